@@ -1,0 +1,236 @@
+"""The native archive file: a standard safetensors file, memory-mapped on load.
+
+Why safetensors: it holds only arrays and a JSON header, so opening a file from anyone runs no code (unlike
+pickle), any safetensors reader can inspect it, and each array sits at a known offset so it can be memory-mapped
+instead of read. A 10,000-policy humanoid archive (about 2 GB of float32 parameters) is therefore never copied
+into RAM by loading; rows are read when a data loader asks for them.
+
+Layout (format version 1):
+
+- tensors ``params`` (N, P) float32 or float16, ``measures`` (N, k), ``objectives`` (N,), ``obs_mean`` and
+  ``obs_var`` (N, obs), optionally ``traj_lengths`` (N,) and ``extra.<name>`` (N, ...) per-elite fields;
+- ``__metadata__``: ``{"format": "lightning_pdiff.archive", "format_version": "1", "archive": <JSON>}`` where the
+  JSON holds the policy spec, grid, env, labels and free-form metadata.
+
+The file is written by hand (header then one array at a time) so saving a memory-mapped archive does not
+materialise it either; :func:`save_archive` writes to a temporary file and renames it, so a crash never leaves a
+half-written archive in place of a good one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import tempfile
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from lightning_pdiff.archive.archive import Archive, ArchiveError, EnvInfo, GridSpec
+from lightning_pdiff.archive.spec import PolicySpec
+
+FORMAT_NAME = "lightning_pdiff.archive"
+FORMAT_VERSION = 1
+SUFFIX = ".safetensors"
+
+_DTYPES = {
+    np.dtype("float64"): "F64",
+    np.dtype("float32"): "F32",
+    np.dtype("float16"): "F16",
+    np.dtype("int64"): "I64",
+    np.dtype("int32"): "I32",
+    np.dtype("uint8"): "U8",
+    np.dtype("bool"): "BOOL",
+}
+_NP_DTYPES = {v: k for k, v in _DTYPES.items()}
+_CHUNK_ROWS = 4096
+_MAX_HEADER = 100 * 1024 * 1024
+
+
+def is_native(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a safetensors file written by this project (checks the header only)."""
+    try:
+        header = _read_header(Path(path))
+    except (ArchiveError, OSError):
+        return False
+    return header.get("__metadata__", {}).get("format") == FORMAT_NAME
+
+
+def save_archive(
+    archive: Archive,
+    path: str | os.PathLike,
+    overwrite: bool = False,
+    param_dtype: Literal["float32", "float16"] = "float32",
+) -> Path:
+    """Write ``archive`` to ``path`` in the native format.
+
+    Args:
+        archive: The archive to write.
+        path: Destination file (conventionally ``*.safetensors``).
+        overwrite: Replace an existing file. Without it an existing file is never touched.
+        param_dtype: Storage dtype of ``params``; ``float16`` halves the file, loading restores float32.
+
+    Returns:
+        The path written.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is false.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: already exists (pass overwrite=True / --overwrite to replace it)")
+    arrays: dict[str, tuple[np.ndarray, np.dtype]] = {
+        "params": (archive.params, np.dtype(param_dtype)),
+        "measures": (archive.measures, np.dtype("float32")),
+        "objectives": (archive.objectives, np.dtype("float32")),
+        "obs_mean": (archive.obs_mean, np.dtype("float32")),
+        "obs_var": (archive.obs_var, np.dtype("float32")),
+    }
+    if archive.traj_lengths is not None:
+        arrays["traj_lengths"] = (archive.traj_lengths, np.dtype("int32"))
+    for name, value in archive.extras.items():
+        value = np.asarray(value)
+        if value.dtype not in _DTYPES:
+            raise TypeError(f"extra field {name!r} has unsupported dtype {value.dtype}")
+        arrays[f"extra.{name}"] = (value, value.dtype)
+
+    doc = {
+        "spec": archive.spec.to_dict(),
+        "grid": archive.grid.to_dict(),
+        "env": archive.env.to_dict() if archive.env else None,
+        "labels": archive.labels,
+        "metadata": archive.metadata,
+    }
+    header: dict[str, Any] = {
+        "__metadata__": {
+            "format": FORMAT_NAME,
+            "format_version": str(FORMAT_VERSION),
+            "archive": json.dumps(doc),
+        }
+    }
+    offset = 0
+    for name, (value, dtype) in arrays.items():
+        nbytes = int(np.prod(value.shape)) * dtype.itemsize
+        header[name] = {"dtype": _DTYPES[dtype], "shape": list(value.shape), "data_offsets": [offset, offset + nbytes]}
+        offset += nbytes
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)  # safetensors pads the header to 8 bytes so arrays stay aligned
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(struct.pack("<Q", len(raw)))
+            f.write(raw)
+            for value, dtype in arrays.values():
+                for s in range(0, max(len(value), 1), _CHUNK_ROWS):
+                    block = np.ascontiguousarray(np.asarray(value[s : s + _CHUNK_ROWS]), dtype=dtype)
+                    f.write(block.astype(dtype.newbyteorder("<"), copy=False).tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_archive_native(path: str | os.PathLike, mmap: bool = True) -> Archive:
+    """Read a native archive.
+
+    Args:
+        path: A file written by :func:`save_archive`.
+        mmap: Memory-map float32 ``params`` (read lazily, never copied). float16 storage is converted to float32
+            in memory.
+
+    Raises:
+        ArchiveError: not a native archive, an unknown version, a truncated file or an inconsistent header.
+    """
+    path = Path(path)
+    header = _read_header(path)
+    meta = header.pop("__metadata__", {})
+    if meta.get("format") != FORMAT_NAME:
+        raise ArchiveError(f"{path}: a safetensors file, but not a lightning_pdiff archive (no format tag)")
+    version = int(meta.get("format_version", -1))
+    if version > FORMAT_VERSION or version < 1:
+        raise ArchiveError(
+            f"{path}: archive format version {version} is not supported (this release reads 1..{FORMAT_VERSION})"
+        )
+    try:
+        doc = json.loads(meta["archive"])
+        spec = PolicySpec.from_dict(doc["spec"])
+        grid = GridSpec.from_dict(doc["grid"])
+        env = EnvInfo.from_dict(doc["env"]) if doc.get("env") else None
+    except (KeyError, TypeError, ValueError) as e:
+        raise ArchiveError(f"{path}: corrupt archive header ({e})") from None
+
+    data_start = 8 + int(header.pop("__header_len__"))
+    file_size = path.stat().st_size
+    arrays: dict[str, np.ndarray] = {}
+    for name, info in header.items():
+        try:
+            dtype = _NP_DTYPES[info["dtype"]]
+            shape = tuple(int(s) for s in info["shape"])
+            begin, end = (int(x) for x in info["data_offsets"])
+        except (KeyError, TypeError, ValueError):
+            raise ArchiveError(f"{path}: corrupt entry {name!r} in the header") from None
+        if end - begin != int(np.prod(shape)) * dtype.itemsize:
+            raise ArchiveError(f"{path}: entry {name!r} has {end - begin} bytes for shape {shape}")
+        if data_start + end > file_size:
+            raise ArchiveError(
+                f"{path}: file is truncated ({file_size} bytes, {name!r} needs {data_start + end})"
+            )
+        if int(np.prod(shape)) == 0:
+            arrays[name] = np.zeros(shape, dtype=dtype)
+        elif mmap and name == "params" and dtype == np.float32:
+            arrays[name] = np.memmap(path, dtype="<f4", mode="r", offset=data_start + begin, shape=shape)
+        else:
+            with open(path, "rb") as f:
+                f.seek(data_start + begin)
+                arrays[name] = np.frombuffer(f.read(end - begin), dtype=dtype.newbyteorder("<")).reshape(shape)
+    missing = {"params", "measures", "objectives", "obs_mean", "obs_var"} - arrays.keys()
+    if missing:
+        raise ArchiveError(f"{path}: missing arrays {sorted(missing)}")
+
+    params = arrays["params"]
+    if params.dtype != np.float32:
+        params = params.astype(np.float32)
+    return Archive(
+        params=params,
+        measures=arrays["measures"].astype(np.float32, copy=False),
+        objectives=arrays["objectives"].astype(np.float32, copy=False),
+        obs_mean=arrays["obs_mean"].astype(np.float32, copy=False),
+        obs_var=arrays["obs_var"].astype(np.float32, copy=False),
+        spec=spec,
+        grid=grid,
+        env=env,
+        traj_lengths=arrays.get("traj_lengths"),
+        labels=doc.get("labels"),
+        extras={k[len("extra.") :]: v for k, v in arrays.items() if k.startswith("extra.")},
+        metadata=doc.get("metadata") or {},
+        source=str(path),
+    )
+
+
+def _read_header(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise ArchiveError(f"{path}: file is truncated or empty ({len(head)} bytes)")
+            (n,) = struct.unpack("<Q", head)
+            if n <= 0 or n > _MAX_HEADER:
+                raise ArchiveError(f"{path}: not a safetensors archive (header length {n})")
+            raw = f.read(n)
+    except FileNotFoundError:
+        raise ArchiveError(f"{path}: no such file") from None
+    if len(raw) < n:
+        raise ArchiveError(f"{path}: file is truncated inside its header")
+    try:
+        header = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ArchiveError(f"{path}: corrupt header (not valid JSON)") from None
+    if not isinstance(header, dict):
+        raise ArchiveError(f"{path}: corrupt header")
+    header["__header_len__"] = n
+    return header

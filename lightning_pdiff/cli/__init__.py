@@ -1,0 +1,1 @@
+"""The ``pdiff`` command line."""

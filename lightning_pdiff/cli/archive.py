@@ -1,0 +1,91 @@
+"""``pdiff archive ...``: inspect and convert archive files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from lightning_pdiff.archive import load_archive, save_archive
+
+
+def add_read_options(p: argparse.ArgumentParser) -> None:
+    """Options every command that reads an archive accepts."""
+    p.add_argument("--trust-pickle", action="store_true", help="allow opening pickles (runs code from the file)")
+    p.add_argument("--env", help="env name, for files that do not record it (e.g. PPGA pickles)")
+    p.add_argument("--backend", help="Brax backend the elites were evaluated with, if the file does not say")
+    p.add_argument("--episode-length", type=int, help="episode length, if the file does not say")
+    p.add_argument("--grid-dims", type=int, nargs="+", help="grid cells per measure, if the file does not say")
+    p.add_argument("--hidden-sizes", type=int, nargs="+", default=[128, 128], help="policy hidden widths")
+    p.add_argument("--drop-nonfinite", action="store_true", help="drop elites with NaN/Inf values instead of failing")
+
+
+def read(args: argparse.Namespace, path: str):
+    return load_archive(
+        path,
+        trust_pickle=args.trust_pickle,
+        env=args.env,
+        backend=args.backend,
+        episode_length=args.episode_length,
+        grid_dims=args.grid_dims,
+        hidden_sizes=tuple(args.hidden_sizes),
+        nonfinite="drop" if args.drop_nonfinite else "raise",
+    )
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    archive = read(args, args.path)
+    summary = archive.summary()
+    summary["file_bytes"] = Path(args.path).stat().st_size
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    env = summary["env"]
+    lines = [
+        f"archive       {args.path}",
+        f"elites        {summary['num_elites']}  (coverage {summary['coverage']:.1%} of a "
+        f"{'x'.join(map(str, summary['grid_dims']))} grid)",
+        f"measures      {summary['measure_dim']} dims",
+        f"policy        obs {summary['obs_dim']}, act {summary['action_dim']}, hidden "
+        f"{'x'.join(map(str, summary['hidden_sizes']))}, {summary['num_params']:,} parameters",
+        f"objective     min {summary['objective_min']:.2f}  mean {summary['objective_mean']:.2f}  "
+        f"max {summary['objective_max']:.2f}",
+        f"QD score      {summary['qd_score_pyribs']:,.1f} (sum of objectives)"
+        + (f", {summary['qd_score_ppga']:,.1f} (PPGA offset)" if summary["qd_score_ppga"] is not None else ""),
+        f"env           {env['name']} / {env['backend']} / {env['episode_length']} steps" if env else "env           unknown",
+        f"labels        {'yes' if summary['has_labels'] else 'no'}",
+        f"size          {summary['file_bytes']:,} bytes on disk, {summary['array_bytes']:,} bytes as float32",
+    ]
+    print("\n".join(lines))
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    dst = Path(args.dst)
+    if dst.exists() and not args.overwrite:
+        # Check before reading: a long read must not end in a refusal, and the existing file is never touched.
+        raise FileExistsError(f"{dst}: already exists (pass --overwrite to replace it)")
+    archive = read(args, args.src)
+    save_archive(archive, dst, overwrite=args.overwrite, param_dtype="float16" if args.float16 else "float32")
+    print(f"wrote {dst}: {len(archive)} elites, {archive.spec.num_params} parameters each", file=sys.stderr)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("archive", help="inspect, convert and generate archives")
+    asub = p.add_subparsers(dest="archive_command", required=True)
+
+    info = asub.add_parser("info", help="summarise an archive file")
+    info.add_argument("path")
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    add_read_options(info)
+    info.set_defaults(func=cmd_info)
+
+    conv = asub.add_parser("convert", help="convert any readable archive into the native format")
+    conv.add_argument("src")
+    conv.add_argument("dst")
+    conv.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
+    conv.add_argument("--float16", action="store_true", help="store parameters as float16 (half the size)")
+    add_read_options(conv)
+    conv.set_defaults(func=cmd_convert)

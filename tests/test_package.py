@@ -1,0 +1,18 @@
+"""The distribution ships both import packages and the console script."""
+
+import importlib.metadata
+import subprocess
+import sys
+
+
+def test_distribution_declares_packages_and_script():
+    dist = importlib.metadata.distribution("lightning-pdiff")
+    scripts = {ep.name: ep.value for ep in dist.entry_points if ep.group == "console_scripts"}
+    assert scripts["pdiff"] == "lightning_pdiff.cli.main:main"
+
+
+def test_callbacks_import_outside_the_checkout(tmp_path):
+    # Run from an unrelated directory so the checkout is not on sys.path by accident.
+    code = "import callbacks, lightning_pdiff, os; print(os.path.dirname(callbacks.__file__))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert "callbacks" in out.stdout
