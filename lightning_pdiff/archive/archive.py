@@ -77,8 +77,9 @@ class GridSpec:
         """Flat cell index of each row of ``measures`` ``(N, k)``; values outside the bounds go to edge cells."""
         m = np.asarray(measures, dtype=np.float64)
         lo, up, dims = np.asarray(self.lower), np.asarray(self.upper), np.asarray(self.dims)
-        # Same epsilon as pyribs' GridArchive so a measure on a boundary lands in the same cell.
-        idx = np.floor((m - lo) / (up - lo) * dims + 1e-6).astype(np.int64)
+        # pyribs' GridArchive formula exactly (epsilon before dividing by the range, truncation toward zero),
+        # so a measure on a cell boundary lands in the same cell as in pyribs.
+        idx = ((dims * (m - lo) + 1e-6) / (up - lo)).astype(np.int64)
         idx = np.clip(idx, 0, dims - 1)
         return np.ravel_multi_index(tuple(idx.T), self.dims)
 
