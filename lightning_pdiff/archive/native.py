@@ -128,6 +128,10 @@ def save_archive(
                 for s in range(0, max(len(value), 1), _CHUNK_ROWS):
                     block = np.ascontiguousarray(np.asarray(value[s : s + _CHUNK_ROWS]), dtype=dtype)
                     f.write(block.astype(dtype.newbyteorder("<"), copy=False).tobytes())
+        # mkstemp makes the file private (0600); give it the permissions a plain open() would have.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

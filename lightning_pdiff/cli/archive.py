@@ -72,6 +72,35 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_generate(args: argparse.Namespace) -> int:
+    from lightning_pdiff.qd.generator import generate
+
+    archive = generate(
+        env=args.env,
+        grid_dims=args.grid,
+        out=args.out,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        iterations=args.iterations,
+        param_dtype="float16" if args.float16 else "float32",
+        batch_size=args.batch_size,
+        episodes=args.episodes,
+        episode_length=args.episode_length,
+        backend=args.backend,
+        seed=args.seed,
+        iso_sigma=args.iso_sigma,
+        line_sigma=args.line_sigma,
+        checkpoint_every=args.checkpoint_every,
+    )
+    state = archive.metadata["generator_state"]
+    print(
+        f"wrote {args.out}: {len(archive)} elites, coverage {archive.coverage:.3f}, "
+        f"QD score {archive.qd_score('ppga'):.1f} (PPGA offset), {state['evaluations']} evaluations "
+        f"in {state['elapsed_s']:.0f} s"
+    )
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("archive", help="inspect, convert and generate archives")
     asub = p.add_subparsers(dest="archive_command", required=True)
@@ -89,3 +118,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv.add_argument("--float16", action="store_true", help="store parameters as float16 (half the size)")
     add_read_options(conv)
     conv.set_defaults(func=cmd_convert)
+
+    gen = asub.add_parser("generate", help="make a real archive with MAP-Elites (Iso+LineDD) on Brax")
+    gen.add_argument("--env", default="walker2d")
+    gen.add_argument("--grid", type=int, nargs="+", default=[25, 25], help="cells per measure")
+    gen.add_argument("--iterations", type=int, default=100)
+    gen.add_argument("--batch-size", type=int, default=128, help="candidates per iteration")
+    gen.add_argument("--episodes", type=int, default=4, help="episodes per candidate (scored by the mean)")
+    gen.add_argument("--episode-length", type=int, default=250)
+    gen.add_argument("--backend", default="spring")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--iso-sigma", type=float, default=0.005)
+    gen.add_argument("--line-sigma", type=float, default=0.05)
+    gen.add_argument("--checkpoint-every", type=int, default=25, help="iterations between checkpoints")
+    gen.add_argument("--out", required=True)
+    gen.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
+    gen.add_argument("--overwrite", action="store_true")
+    gen.add_argument("--float16", action="store_true",
+                     help="store parameters as float16 (candidates are rounded before evaluation)")
+    gen.set_defaults(func=cmd_generate)

@@ -1,0 +1,236 @@
+"""Feet-contact locomotion environments on current Brax.
+
+The behaviour descriptor of an episode is, for each foot, the fraction of steps (up to the first ``done``) in
+which that foot touches something: the measure PPGA and QDax use. Brax envs are built with ``debug=True`` so the
+pipeline state carries the contact set; a foot touches when some contact involving its link has a non-positive
+distance.
+
+:data:`ENV_SPECS` holds the facts about each env (measure size, feet links, observation and action sizes on
+Brax 0.14, QD-score offset); :func:`make_env` builds a :class:`LocomotionEnv`, a thin functional wrapper with
+``reset``/``step`` that clips actions to ``[-1, 1]`` and returns the feet contacts of each step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP, Archive, ArchiveError
+
+#: Brax pipelines whose state has a ``Contact`` with ``link_idx``/``dist`` that the feet measure can read.
+CONTACT_BACKENDS: tuple[str, ...] = ("spring", "generalized", "positional")
+
+#: Backends that build and step but whose contact set is useless for measures.
+CONTACTLESS_BACKENDS: tuple[str, ...] = ("positional",)
+
+#: The PPGA/QDax trainable-only backend name: archives from Brax v1 cannot be replayed on current Brax.
+BRAX_V1 = "brax-v1"
+
+
+@dataclasses.dataclass(frozen=True)
+class LocomotionEnvSpec:
+    """Facts about one feet-contact locomotion env.
+
+    Attributes:
+        name: Brax env name.
+        feet: Link indices of the feet in the Brax system, one measure per foot.
+        foot_names: Link names of the feet (``""`` where the MJCF leaves the link unnamed, e.g. ant).
+        obs_dim: Observation size on current Brax.
+        action_dim: Action size.
+        qd_offset: Per-step QD-score offset (PPGA convention).
+    """
+
+    name: str
+    feet: tuple[int, ...]
+    foot_names: tuple[str, ...]
+    obs_dim: int
+    action_dim: int
+    qd_offset: float
+
+    @property
+    def measure_dim(self) -> int:
+        """Number of measures: one contact fraction per foot."""
+        return len(self.feet)
+
+
+# Values checked against brax 0.14.2 by tests/test_envs.py (built env sizes and link names).
+ENV_SPECS: dict[str, LocomotionEnvSpec] = {
+    spec.name: spec
+    for spec in (
+        LocomotionEnvSpec("walker2d", (3, 6), ("foot", "foot_left"), 17, 6, QD_OFFSETS_PER_STEP["walker2d"]),
+        LocomotionEnvSpec("halfcheetah", (3, 6), ("bfoot", "ffoot"), 17, 6, QD_OFFSETS_PER_STEP["halfcheetah"]),
+        LocomotionEnvSpec("hopper", (3,), ("foot",), 11, 3, QD_OFFSETS_PER_STEP["hopper"]),
+        LocomotionEnvSpec(
+            "humanoid", (4, 6), ("right_shin", "left_shin"), 244, 17, QD_OFFSETS_PER_STEP["humanoid"]
+        ),
+        # Ant's lower legs are unnamed in Brax's MJCF; they are the children of the aux_1..aux_4 hip links.
+        LocomotionEnvSpec("ant", (2, 4, 6, 8), ("", "", "", ""), 27, 8, QD_OFFSETS_PER_STEP["ant"]),
+    )
+}
+
+
+def get_env_spec(name: str) -> LocomotionEnvSpec:
+    """The :class:`LocomotionEnvSpec` of a registered env.
+
+    Raises:
+        KeyError: for an unknown env name (the message lists the known ones).
+    """
+    try:
+        return ENV_SPECS[name]
+    except KeyError:
+        raise KeyError(f"unknown locomotion env {name!r}; known: {sorted(ENV_SPECS)}") from None
+
+
+def check_backend(backend: str, allow_contactless: bool = False) -> None:
+    """Refuse a backend the feet measure cannot use.
+
+    Args:
+        backend: Brax pipeline name.
+        allow_contactless: Accept ``positional``, which almost never registers contact (its measures are ~0).
+
+    Raises:
+        ValueError: for ``brax-v1``, ``mjx`` or unknown backends, and for ``positional`` unless allowed.
+    """
+    if backend == BRAX_V1:
+        raise ValueError("Brax v1 is not available on current Brax: PPGA archives can be trained on, not replayed")
+    if backend not in CONTACT_BACKENDS:
+        raise ValueError(
+            f"backend {backend!r} is not supported for feet-contact measures; use one of {list(CONTACT_BACKENDS)}"
+        )
+    if backend in CONTACTLESS_BACKENDS and not allow_contactless:
+        raise ValueError(
+            f"the {backend!r} backend almost never registers foot contact, so its measures are meaningless; "
+            "use 'spring' or 'generalized', or pass allow_contactless=True if you only need returns"
+        )
+
+
+def foot_contact(pipeline_state: Any, feet: tuple[int, ...]) -> jax.Array:
+    """Which feet touch something in a Brax pipeline state.
+
+    Args:
+        pipeline_state: A Brax pipeline state built with ``debug=True`` (has ``contact``).
+        feet: Link indices of the feet.
+
+    Returns:
+        ``(len(feet),)`` bool.
+    """
+    contact = pipeline_state.contact
+    touching = contact.dist <= 0
+    links = contact.link_idx[1]
+    return jnp.stack([jnp.any((links == foot) & touching) for foot in feet])
+
+
+class LocomotionEnv:
+    """A Brax locomotion env that clips actions and reports feet contacts.
+
+    Functional like Brax itself: :meth:`reset` and :meth:`step` are pure and can be jitted and vmapped.
+    There is no auto-reset: after ``done`` the underlying env keeps stepping, and callers mask those steps.
+
+    Args:
+        name: A key of :data:`ENV_SPECS`.
+        backend: Brax pipeline (``spring`` by default: fast on CPU and registers contact).
+        episode_length: Steps per episode (used by callers; the env itself never truncates).
+        allow_contactless: Accept the ``positional`` backend although its measures are meaningless.
+        **brax_kwargs: Passed to ``brax.envs.get_environment`` (e.g. reward weights).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        backend: str = "spring",
+        episode_length: int = 1000,
+        allow_contactless: bool = False,
+        **brax_kwargs: Any,
+    ) -> None:
+        # Imported here so importing this module (e.g. for ENV_SPECS) does not load Brax's physics stack.
+        from brax import envs as brax_envs
+
+        self.spec = get_env_spec(name)
+        check_backend(backend, allow_contactless)
+        if episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {episode_length}")
+        self.backend = backend
+        self.episode_length = int(episode_length)
+        with warnings.catch_warnings():
+            # Brax's notice that it is unmaintained, raised on every env build; REFERENCE section 3 explains the
+            # choice of Brax, so repeating it in every run and test only hides other warnings.
+            warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
+            self.brax_env = brax_envs.get_environment(name, backend=backend, debug=True, **brax_kwargs)
+        # Shapes only: Brax's own `observation_size` runs an eager, op-by-op reset that takes ~20 s on CPU.
+        self._state_shape = jax.eval_shape(self.brax_env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self._state_shape.obs.shape[-1])
+
+    @property
+    def state_bytes(self) -> int:
+        """Bytes of one env state (pipeline state with contacts included)."""
+        return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(self._state_shape)))
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.brax_env.action_size)
+
+    @property
+    def measure_dim(self) -> int:
+        return self.spec.measure_dim
+
+    def reset(self, key: jax.Array) -> Any:
+        """A fresh Brax ``State`` from a PRNG key."""
+        return self.brax_env.reset(key)
+
+    def step(self, state: Any, action: jax.Array) -> tuple[Any, jax.Array]:
+        """One step with the action clipped to ``[-1, 1]``.
+
+        Returns:
+            The next Brax ``State`` and the ``(measure_dim,)`` bool feet contacts of that state.
+        """
+        nxt = self.brax_env.step(state, jnp.clip(action, -1.0, 1.0))
+        return nxt, foot_contact(nxt.pipeline_state, self.spec.feet)
+
+
+def make_env(
+    name: str, backend: str = "spring", episode_length: int = 1000, allow_contactless: bool = False, **kwargs: Any
+) -> LocomotionEnv:
+    """Build a :class:`LocomotionEnv` (see its arguments)."""
+    return LocomotionEnv(name, backend, episode_length, allow_contactless, **kwargs)
+
+
+def check_archive_fits(archive: Archive, env_spec: LocomotionEnvSpec) -> None:
+    """Check that an archive's policies can be rolled out in an env.
+
+    Args:
+        archive: The archive to replay.
+        env_spec: The env to replay it in.
+
+    Raises:
+        ArchiveError: when the archive was made on Brax v1 (PPGA archives: trainable, not replayable), on another
+            env, or its policies' observation/action sizes or measure count differ from the env's.
+    """
+    where = archive.source or "archive"
+    info = archive.env
+    if info is not None and info.backend == BRAX_V1:
+        raise ArchiveError(
+            f"{where}: made on Brax v1 ({info.name}), which current Brax cannot replay (observations differ); "
+            "its elites can be used for training but not re-evaluated"
+        )
+    if info is not None and info.name != env_spec.name:
+        raise ArchiveError(f"{where}: made on env {info.name!r}, cannot be evaluated on {env_spec.name!r}")
+    problems = []
+    if archive.spec.obs_dim != env_spec.obs_dim:
+        problems.append(f"observation size {archive.spec.obs_dim} != env's {env_spec.obs_dim}")
+    if archive.spec.action_dim != env_spec.action_dim:
+        problems.append(f"action size {archive.spec.action_dim} != env's {env_spec.action_dim}")
+    if archive.measure_dim != env_spec.measure_dim:
+        problems.append(f"{archive.measure_dim} measures != env's {env_spec.measure_dim} feet")
+    if problems:
+        raise ArchiveError(f"{where}: policies do not fit {env_spec.name}: " + "; ".join(problems))

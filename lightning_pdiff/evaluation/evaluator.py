@@ -1,0 +1,454 @@
+"""Batched, jitted Brax rollouts of flat-parameter MLP policies with feet-contact measures.
+
+One function ``jit(vmap(policies)(vmap(episodes)(lax.scan(steps))))`` is compiled once per
+``(env, backend, chunk, episodes, episode length, policy spec, deterministic)`` and kept in a module-level cache,
+so constructing several :class:`Evaluator` objects with the same settings, or calling one many times, never
+retraces. Batches larger than the compiled chunk are split; a short last chunk is padded to the chunk size.
+
+Episodes end at their first ``done``: the return sums rewards up to and including that step, the measures are
+the per-foot fractions of those steps with the foot in contact, and the length counts them (at most ``T``).
+
+Numerical note (CPU, measured on walker2d/spring, jax 0.10.2): within one compiled chunk size a policy's result
+does not depend on its batch position or on the other policies in the batch (permuted batches of 4 and of 64
+policies were bit-identical). The compiled chunk size itself matters: XLA generates different code for other
+shapes, so evaluating the same policies in chunks of 16 instead of 64 moved every result (random-init actors,
+T=250: mean returns by up to 0.6, single episodes by up to 2.5, contact fractions by up to 0.024; 3x-scaled,
+more chaotic actors: up to 24 / 94 / 0.11, with 58 of 256 episodes ending at another step). Small chunks (2 vs 4)
+agreed bit for bit. Chaotic dynamics amplify last-bit differences; compare policies evaluated with the same chunk
+size, ideally in the same call. The chunk size depends only on ``num_policies``, ``num_episodes``, the env and
+the memory budget, so the same settings always give the same numbers.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Let torch share a GPU with JAX: without this JAX grabs 75% of GPU memory when its backend starts. Only read
+# when a JAX backend is first initialised, so setting it at import time of this module is early enough.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import dataclasses  # noqa: E402
+import logging  # noqa: E402
+import threading  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec  # noqa: E402
+from lightning_pdiff.envs.locomotion import LocomotionEnv, make_env  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+ArrayLike = torch.Tensor | np.ndarray | jax.Array
+
+#: Env var naming the persistent compilation cache folder; ``0`` disables the cache.
+CACHE_ENV_VAR = "PDIFF_JAX_CACHE"
+
+# Rough peak bytes of one env in the rollout, in multiples of its state size (scan carries, physics temporaries).
+# XLA's memory analysis on walker2d/spring, 64 policies x 4 episodes: temporaries ~13 states per env; the margin
+# is for heavier envs (not measured).
+_STATE_BYTES_FACTOR = 16
+
+_cache_lock = threading.Lock()
+_cache_configured = False
+_ENVS: dict[tuple[str, str, bool], LocomotionEnv] = {}
+_COMPILED: dict["_RolloutKey", Callable[..., Any]] = {}
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/lightning_pdiff/jax`` (``~/.cache/lightning_pdiff/jax`` when XDG is unset)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "lightning_pdiff" / "jax"
+
+
+def setup_compilation_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache once per process (idempotent).
+
+    The folder is ``$PDIFF_JAX_CACHE`` if set (``0`` disables the cache), else :func:`default_cache_dir`. A cache
+    folder the user already configured through ``jax.config`` is left alone. Must run before the first compile:
+    JAX fixes its cache when it first compiles.
+
+    Returns:
+        The cache folder in use, or ``None`` when disabled.
+    """
+    global _cache_configured
+    with _cache_lock:
+        current = jax.config.jax_compilation_cache_dir
+        if _cache_configured or current:
+            return Path(current) if current else None
+        _cache_configured = True
+        choice = os.environ.get(CACHE_ENV_VAR)
+        if choice == "0":
+            return None
+        path = Path(choice) if choice else default_cache_dir()
+        path.mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        return path
+
+
+def clear_compiled_rollouts() -> None:
+    """Forget compiled rollouts (the persistent cache on disk is kept). For benchmarks and tests."""
+    _COMPILED.clear()
+
+
+@dataclasses.dataclass(frozen=True)
+class _RolloutKey:
+    env: str
+    backend: str
+    chunk: int
+    num_episodes: int
+    episode_length: int
+    spec: PolicySpec
+    deterministic: bool
+    allow_contactless: bool
+
+
+@dataclasses.dataclass
+class EvalResult:
+    """Rollout results for ``B`` policies, ``E`` episodes each (numpy arrays).
+
+    Attributes:
+        objectives: ``(B,)`` mean episode return (NaN for non-finite policies).
+        measures: ``(B, k)`` mean over episodes of the per-foot contact fractions (NaN for non-finite policies).
+        episode_returns: ``(B, E)`` return of each episode.
+        episode_measures: ``(B, E, k)`` contact fractions of each episode.
+        episode_lengths: ``(B, E)`` steps until the first ``done`` (at most the episode length).
+        obs_count: ``(B,)`` number of raw observations the policy acted on, summed over episodes (0 when
+            non-finite, so a running normaliser is not poisoned).
+        obs_sum: ``(B, obs_dim)`` float64 sum of those raw observations.
+        obs_sumsq: ``(B, obs_dim)`` float64 sum of their squares.
+        nonfinite: ``(B,)`` True where an action, reward or observation was NaN/Inf before the episode ended.
+    """
+
+    objectives: np.ndarray
+    measures: np.ndarray
+    episode_returns: np.ndarray
+    episode_measures: np.ndarray
+    episode_lengths: np.ndarray
+    obs_count: np.ndarray
+    obs_sum: np.ndarray
+    obs_sumsq: np.ndarray
+    nonfinite: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.objectives)
+
+
+def _get_env(name: str, backend: str, allow_contactless: bool) -> LocomotionEnv:
+    key = (name, backend, allow_contactless)
+    if key not in _ENVS:
+        _ENVS[key] = make_env(name, backend, allow_contactless=allow_contactless)
+    return _ENVS[key]
+
+
+def reset_keys(seed: int | jax.Array, num_episodes: int) -> tuple[jax.Array, jax.Array]:
+    """The per-episode PRNG keys the evaluator derives from one seed.
+
+    Args:
+        seed: A seed in ``[0, 2**32)``.
+        num_episodes: ``E``.
+
+    Returns:
+        ``(reset_keys, noise_keys)``, each ``(E, 2)``: episode ``i`` starts from ``env.reset(reset_keys[i])`` and,
+        in stochastic mode, draws step ``t``'s action noise from ``fold_in(noise_keys[i], t)``.
+    """
+    episode_keys = jax.random.split(jax.random.PRNGKey(jnp.asarray(seed, jnp.uint32)), num_episodes)
+    both = jax.vmap(jax.random.split)(episode_keys)
+    return both[:, 0], both[:, 1]
+
+
+def _mlp_layers(spec: PolicySpec, flat: jax.Array) -> tuple[jax.Array | None, list[tuple[jax.Array, jax.Array]]]:
+    """Split one flat vector into ``actor_logstd`` and ``(W^T [in, out], b)`` per layer (static slices)."""
+    logstd = None
+    layers: list[tuple[jax.Array, jax.Array]] = []
+    named = {t.name: t for t in spec.tensors}
+    if spec.has_logstd:
+        t = named["actor_logstd"]
+        logstd = flat[t.start : t.stop]
+    for i in range(spec.num_layers):
+        w = named[f"actor_mean.{2 * i}.weight"]
+        b = named[f"actor_mean.{2 * i}.bias"]
+        # Transposed once per rollout, outside the step loop, so each step is a plain obs @ W^T.
+        layers.append((flat[w.start : w.stop].reshape(w.shape).T, flat[b.start : b.stop]))
+    return logstd, layers
+
+
+def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, episode_length: int,
+                   deterministic: bool) -> Callable[..., Any]:
+    """The un-jitted batched rollout ``(params (B,P), mean (B,o), var (B,o), seeds (B,) uint32) -> dict``."""
+    act_fn = jnp.tanh if spec.activation == "tanh" else jax.nn.relu
+    k = env.measure_dim
+
+    def one_policy(flat: jax.Array, mean: jax.Array, var: jax.Array, seed: jax.Array) -> dict[str, jax.Array]:
+        logstd, layers = _mlp_layers(spec, flat)
+        inv_std = 1.0 / jnp.sqrt(var + OBS_NORM_EPS)
+        std = None if logstd is None or deterministic else jnp.exp(logstd)
+        episode_reset_keys, episode_noise_keys = reset_keys(seed, num_episodes)
+
+        def policy(obs: jax.Array, noise_key: jax.Array, t: jax.Array) -> jax.Array:
+            h = (obs - mean) * inv_std
+            for i, (wt, b) in enumerate(layers):
+                h = h @ wt + b
+                if i < len(layers) - 1:
+                    h = act_fn(h)
+            if std is not None:
+                h = h + std * jax.random.normal(jax.random.fold_in(noise_key, t), h.shape)
+            return h
+
+        def one_episode(reset_key: jax.Array, noise_key: jax.Array) -> dict[str, jax.Array]:
+            state = env.reset(reset_key)
+            obs_dim = state.obs.shape[-1]
+            init = dict(
+                state=state,
+                alive=jnp.array(True),
+                ret=jnp.zeros(()),
+                contacts=jnp.zeros((k,)),
+                length=jnp.zeros((), jnp.int32),
+                obs_sum=jnp.zeros((obs_dim,)),
+                obs_sumsq=jnp.zeros((obs_dim,)),
+                bad=jnp.array(False),
+            )
+
+            def step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
+                obs = c["state"].obs
+                action = policy(obs, noise_key, t)
+                nxt, contact = env.step(c["state"], action)
+                alive = c["alive"]
+                finite = jnp.all(jnp.isfinite(action)) & jnp.isfinite(nxt.reward) & jnp.all(jnp.isfinite(obs))
+                # `where`, not multiplication by a mask: steps after done (or NaN garbage) must add exactly 0.
+                return dict(
+                    state=nxt,
+                    alive=alive & (nxt.done == 0),
+                    ret=c["ret"] + jnp.where(alive, nxt.reward, 0.0),
+                    contacts=c["contacts"] + jnp.where(alive, contact.astype(jnp.float32), 0.0),
+                    length=c["length"] + alive.astype(jnp.int32),
+                    obs_sum=c["obs_sum"] + jnp.where(alive, obs, 0.0),
+                    obs_sumsq=c["obs_sumsq"] + jnp.where(alive, obs * obs, 0.0),
+                    bad=c["bad"] | (alive & ~finite),
+                ), None
+
+            final, _ = jax.lax.scan(step, init, jnp.arange(episode_length, dtype=jnp.uint32))
+            final.pop("state")
+            final.pop("alive")
+            return final
+
+        return jax.vmap(one_episode)(episode_reset_keys, episode_noise_keys)
+
+    return jax.vmap(one_policy)
+
+
+def _compiled_rollout(key: _RolloutKey) -> Callable[..., Any]:
+    """The AOT-compiled rollout for ``key`` (compiled on first request, then reused)."""
+    fn = _COMPILED.get(key)
+    if fn is None:
+        setup_compilation_cache()
+        env = _get_env(key.env, key.backend, key.allow_contactless)
+        rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic)
+        b, o = key.chunk, key.spec.obs_dim
+        shapes = (
+            jax.ShapeDtypeStruct((b, key.spec.num_params), jnp.float32),
+            jax.ShapeDtypeStruct((b, o), jnp.float32),
+            jax.ShapeDtypeStruct((b, o), jnp.float32),
+            jax.ShapeDtypeStruct((b,), jnp.uint32),
+        )
+        # Compiled ahead of time: a call with another shape fails loudly instead of silently retracing.
+        fn = jax.jit(rollout).lower(*shapes).compile()
+        _COMPILED[key] = fn
+    return fn
+
+
+def _to_jax(x: ArrayLike, name: str, shape: tuple[int, ...]) -> jax.Array:
+    """A float32 jax array, zero-copy from a contiguous float32 torch tensor (copies otherwise)."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+        if t.dtype != torch.float32:
+            t = t.float()
+        t = t.contiguous()
+        try:
+            arr = jax.dlpack.from_dlpack(t)
+        except (RuntimeError, TypeError, ValueError, BufferError):
+            # e.g. a device JAX was not built for: go through host memory.
+            arr = jnp.asarray(t.cpu().numpy())
+    else:
+        arr = jnp.asarray(x, dtype=jnp.float32)
+    if tuple(arr.shape) != shape:
+        raise ValueError(f"{name} has shape {tuple(arr.shape)}, expected {shape}")
+    return arr
+
+
+def _seeds(seed: int | np.ndarray, batch: int) -> np.ndarray:
+    s = np.asarray(seed)
+    if s.ndim == 0:
+        s = np.full(batch, int(s), dtype=np.int64)
+    if s.shape != (batch,):
+        raise ValueError(f"seed must be an int or an array of shape ({batch},), got shape {s.shape}")
+    if not np.issubdtype(s.dtype, np.integer):
+        raise ValueError(f"seeds must be integers, got dtype {s.dtype}")
+    if (s < 0).any() or (s >= 2**32).any():
+        raise ValueError("seeds must lie in [0, 2**32)")
+    return s.astype(np.uint32)
+
+
+def choose_chunk(num_policies: int, num_episodes: int, state_bytes: int, num_params: int,
+                 memory_budget_mb: float) -> int:
+    """Policies per compiled call: as many as fit the memory budget, at most ``num_policies``, at least 1.
+
+    Args:
+        num_policies: Batch size the caller expects to pass.
+        num_episodes: Episodes per policy.
+        state_bytes: Bytes of one env state.
+        num_params: Flat parameter count of a policy.
+        memory_budget_mb: Memory the rollout may use, in MiB.
+    """
+    per_policy = num_episodes * state_bytes * _STATE_BYTES_FACTOR + 3 * 4 * num_params
+    fit = int(memory_budget_mb * 2**20 // per_policy)
+    return max(1, min(num_policies, fit))
+
+
+class Evaluator:
+    """Rolls out batches of flat-parameter MLP policies in a feet-contact Brax env.
+
+    Args:
+        env: Env name (a key of :data:`lightning_pdiff.envs.ENV_SPECS`).
+        spec: Layout of the policies.
+        num_policies: Batch size compiled for (larger batches are chunked, smaller ones padded).
+        num_episodes: Episodes per policy ``E``; their reset keys come from the seed.
+        episode_length: Steps per episode ``T``.
+        backend: Brax pipeline (``spring``, ``generalized``; ``positional`` only with ``allow_contactless``).
+        deterministic: Act with the mean action; otherwise sample ``mean + exp(logstd) * noise``.
+        memory_budget_mb: Memory one compiled call may use; bounds the chunk size.
+        chunk_size: Policies per compiled call, overriding the budget-based choice.
+        allow_contactless: Accept the ``positional`` backend (measures will be ~0).
+
+    Raises:
+        ValueError: when the env's observation/action sizes differ from ``spec``, or the backend is refused.
+    """
+
+    def __init__(
+        self,
+        env: str,
+        spec: PolicySpec,
+        num_policies: int,
+        num_episodes: int,
+        episode_length: int = 1000,
+        backend: str = "spring",
+        deterministic: bool = True,
+        memory_budget_mb: float = 1024.0,
+        chunk_size: int | None = None,
+        allow_contactless: bool = False,
+    ) -> None:
+        if num_policies <= 0 or num_episodes <= 0 or episode_length <= 0:
+            raise ValueError("num_policies, num_episodes and episode_length must be positive")
+        if not spec.has_logstd and not deterministic:
+            raise ValueError("stochastic evaluation needs policies with actor_logstd")
+        self.env = _get_env(env, backend, allow_contactless)
+        if (spec.obs_dim, spec.action_dim) != (self.env.obs_dim, self.env.action_dim):
+            raise ValueError(
+                f"{spec.describe()} does not fit {env} ({backend}): the env has obs={self.env.obs_dim}, "
+                f"act={self.env.action_dim}"
+            )
+        self.spec = spec
+        self.num_episodes = int(num_episodes)
+        self.episode_length = int(episode_length)
+        self.deterministic = bool(deterministic)
+        if chunk_size is None:
+            chunk_size = choose_chunk(
+                num_policies, num_episodes, self.env.state_bytes, spec.num_params, memory_budget_mb
+            )
+        if chunk_size <= 0:
+            raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+        self.chunk_size = int(chunk_size)
+        self._key = _RolloutKey(env, backend, self.chunk_size, self.num_episodes, self.episode_length, spec,
+                                self.deterministic, allow_contactless)
+
+    @property
+    def measure_dim(self) -> int:
+        return self.env.measure_dim
+
+    def compile(self) -> None:
+        """Compile now (otherwise the first :meth:`evaluate` does)."""
+        _compiled_rollout(self._key)
+
+    def evaluate(
+        self,
+        params: ArrayLike,
+        obs_mean: ArrayLike | None,
+        obs_var: ArrayLike | None,
+        seed: int | np.ndarray = 0,
+    ) -> EvalResult:
+        """Roll out every policy for ``num_episodes`` episodes.
+
+        Args:
+            params: ``(B, num_params)`` flat policy parameters (torch tensors are read zero-copy when contiguous
+                float32).
+            obs_mean: ``(B, obs_dim)`` observation-normaliser means (``None``: zeros).
+            obs_var: ``(B, obs_dim)`` observation-normaliser variances (``None``: ones).
+            seed: One seed (every policy gets the same ``E`` reset keys, so policies are compared on common random
+                numbers) or ``(B,)`` per-policy seeds. Policy ``i`` with seed ``s`` behaves the same whichever
+                way ``s`` was given.
+
+        Returns:
+            The :class:`EvalResult`.
+        """
+        b = int(params.shape[0])
+        o = self.spec.obs_dim
+        flat = _to_jax(params, "params", (b, self.spec.num_params))
+        mean = jnp.zeros((b, o)) if obs_mean is None else _to_jax(obs_mean, "obs_mean", (b, o))
+        var = jnp.ones((b, o)) if obs_var is None else _to_jax(obs_var, "obs_var", (b, o))
+        seeds = jnp.asarray(_seeds(seed, b))
+        fn = _compiled_rollout(self._key)
+
+        c = self.chunk_size
+        outs = []
+        # Dispatch every chunk before reading any back, so host-side slicing overlaps the rollouts.
+        for s in range(0, b, c):
+            n = min(c, b - s)
+            parts = [flat[s : s + n], mean[s : s + n], var[s : s + n], seeds[s : s + n]]
+            if n < c:
+                # Pad with finite dummies (zero policy, unit variance) so the compiled shape is reused.
+                fills = (0.0, 0.0, 1.0, 0)
+                parts = [
+                    jnp.concatenate([p, jnp.full((c - n, *p.shape[1:]), f, p.dtype)]) for p, f in zip(parts, fills)
+                ]
+            outs.append((n, fn(*parts)))
+        host = {name: np.concatenate([np.asarray(out[name])[:n] for n, out in outs]) for name in outs[0][1]}
+        return self._summarise(host)
+
+    def _summarise(self, h: dict[str, np.ndarray]) -> EvalResult:
+        lengths = h["length"].astype(np.int64)
+        bad_ep = h["bad"]
+        nonfinite = bad_ep.any(axis=1)
+        ep_returns = np.where(bad_ep, np.nan, h["ret"]).astype(np.float64)
+        # length >= 1 always: the first step is taken while alive.
+        ep_measures = h["contacts"].astype(np.float64) / np.maximum(lengths, 1)[..., None]
+        ep_measures[bad_ep] = np.nan
+        objectives = ep_returns.mean(axis=1)
+        measures = ep_measures.mean(axis=1)
+        objectives[nonfinite] = np.nan
+        measures[nonfinite] = np.nan
+        obs_sum = h["obs_sum"].astype(np.float64).sum(axis=1)
+        obs_sumsq = h["obs_sumsq"].astype(np.float64).sum(axis=1)
+        obs_count = lengths.sum(axis=1)
+        obs_sum[nonfinite] = 0.0
+        obs_sumsq[nonfinite] = 0.0
+        obs_count[nonfinite] = 0
+        if nonfinite.any():
+            idx = np.flatnonzero(nonfinite)
+            log.warning("%d of %d policies produced NaN/Inf (indices %s); their results are NaN",
+                        len(idx), len(nonfinite), idx[:20].tolist())
+        return EvalResult(
+            objectives=objectives,
+            measures=measures,
+            episode_returns=ep_returns,
+            episode_measures=ep_measures,
+            episode_lengths=lengths,
+            obs_count=obs_count,
+            obs_sum=obs_sum,
+            obs_sumsq=obs_sumsq,
+            nonfinite=nonfinite,
+        )

@@ -1,0 +1,1 @@
+"""Quality-Diversity tools: the MAP-Elites archive generator (and, later, the behaviour labeller)."""

@@ -1,0 +1,345 @@
+"""A MAP-Elites archive generator on current Brax: pyribs (GridArchive + IsoLineEmitter + Scheduler) asks for
+candidate policies, the jitted :class:`~lightning_pdiff.evaluation.evaluator.Evaluator` scores them.
+
+Choices that define the archive (all recorded in its metadata):
+
+- Policies have PPGA's layout (2x128 tanh MLP + ``actor_logstd``); the first batch is PPGA-initialised actors
+  (orthogonal weights, last layer gain 0.01), after that Iso+LineDD mutations of elites.
+- Each candidate is scored by the mean over ``episodes`` episodes from distinct reset keys, deterministic mean
+  action. Elites picked on a single episode are mostly lucky (REFERENCE section 8); averaging several makes
+  the archive reproducible. The seed an elite was evaluated with is stored per elite (``extras["eval_seed"]``),
+  so re-evaluating it with the same episodes gives back its stored objective and measures.
+- Observation normaliser: one running mean/variance over every observation seen so far (the way PPGA's
+  running ``obs_rms`` accumulates). Candidates of iteration ``t`` are evaluated with the statistics as they stood
+  after iteration ``t - 1`` (the very first batch with the identity: mean 0, var 1), and each elite stores the
+  normaliser it was evaluated with. Elites from different iterations therefore carry different normalisers,
+  just as PPGA's do.
+- Checkpoints (every ``checkpoint_every`` iterations, and at the end) are native archives holding the elites plus
+  the generator's state (iteration, normaliser, counters); ``resume=True`` continues from one. The random
+  stream after a resume is reseeded from ``(seed, iteration)``, so a resumed run is as valid as, but not
+  bit-identical to, an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from lightning_pdiff.archive import Archive, ArchiveError, EnvInfo, GridSpec, PolicySpec, load_archive, save_archive
+from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class GeneratorConfig:
+    """Settings of one MAP-Elites run (see module docstring for what they mean)."""
+
+    env: str = "walker2d"
+    grid_dims: tuple[int, ...] = (25, 25)
+    iterations: int = 100
+    batch_size: int = 128
+    episodes: int = 4
+    episode_length: int = 250
+    backend: str = "spring"
+    seed: int = 0
+    iso_sigma: float = 0.005
+    line_sigma: float = 0.05
+    hidden_sizes: tuple[int, ...] = (128, 128)
+    checkpoint_every: int = 25
+    #: Storage dtype of the written archive. With ``float16`` every candidate is rounded to float16 *before* it
+    #: is evaluated, so the stored parameters are exactly the ones whose objective and measures are stored
+    #: (elites are fragile: a relative change of 5e-4, float16's precision, moves many out of their cell).
+    param_dtype: Literal["float32", "float16"] = "float32"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["grid_dims"] = list(self.grid_dims)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+
+class RunningObsStats:
+    """Running mean/variance of raw observations (parallel-moments merge, float64)."""
+
+    def __init__(self, obs_dim: int) -> None:
+        self.count = 0.0
+        self.mean = np.zeros(obs_dim)
+        self.var = np.ones(obs_dim)
+
+    def update(self, count: np.ndarray, total: np.ndarray, total_sq: np.ndarray) -> None:
+        """Merge per-policy sums: ``count (B,)``, ``total (B, obs)``, ``total_sq (B, obs)``."""
+        n = float(np.sum(count))
+        if n <= 0:
+            return
+        b_mean = total.sum(0) / n
+        b_var = np.maximum(total_sq.sum(0) / n - b_mean**2, 0.0)
+        if self.count == 0:
+            self.count, self.mean, self.var = n, b_mean, b_var
+            return
+        tot = self.count + n
+        delta = b_mean - self.mean
+        m2 = self.var * self.count + b_var * n + delta**2 * self.count * n / tot
+        self.mean = self.mean + delta * n / tot
+        self.var = m2 / tot
+        self.count = tot
+
+    def state(self) -> dict[str, Any]:
+        return {"count": self.count, "mean": self.mean.tolist(), "var": self.var.tolist()}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.count = float(state["count"])
+        self.mean = np.asarray(state["mean"], dtype=np.float64)
+        self.var = np.asarray(state["var"], dtype=np.float64)
+
+
+def initial_policies(spec: PolicySpec, n: int, seed: int) -> np.ndarray:
+    """``(n, P)`` PPGA-initialised actors: orthogonal weights (gain sqrt 2, last layer 0.01), zero biases and
+    log-std."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros((n, spec.num_params), np.float32)
+    weights = [t for t in spec.tensors if t.kind == "weight"]
+    for i in range(n):
+        for j, t in enumerate(weights):
+            gain = 0.01 if j == len(weights) - 1 else math.sqrt(2.0)
+            rows, cols = t.shape
+            a = rng.standard_normal((max(rows, cols), min(rows, cols)))
+            q, r = np.linalg.qr(a)
+            q *= np.sign(np.diag(r))
+            w = q if rows >= cols else q.T
+            out[i, t.start : t.stop] = (gain * w[:rows, :cols]).ravel()
+    return out
+
+
+def _eval_seed(seed: int, iteration: int) -> int:
+    # Distinct, reproducible reset keys per iteration (kept below 2**32 for the evaluator).
+    return int((seed * 1_000_003 + iteration * 7_919 + 1) % (2**32 - 1))
+
+
+class ArchiveGenerator:
+    """Runs MAP-Elites and writes a native archive.
+
+    Args:
+        config: The run's settings.
+        out: Final archive path.
+        resume: Continue from ``<out>.ckpt.safetensors`` if it exists.
+        overwrite: Allow replacing an existing ``out``.
+        progress: Show a tqdm progress bar with coverage and QD score.
+    """
+
+    def __init__(
+        self, config: GeneratorConfig, out: str | Path, resume: bool = False, overwrite: bool = False,
+        progress: bool = True,
+    ) -> None:
+        from lightning_pdiff.envs import get_env_spec
+        from lightning_pdiff.evaluation.evaluator import Evaluator
+
+        self.config = config
+        self.out = Path(out)
+        self.checkpoint_path = self.out.with_name(self.out.name.removesuffix(".safetensors") + ".ckpt.safetensors")
+        if self.out.exists() and not overwrite:
+            raise FileExistsError(f"{self.out}: already exists (pass --overwrite to replace it)")
+        self.progress = progress
+        env_spec = get_env_spec(config.env)
+        if len(config.grid_dims) != env_spec.measure_dim:
+            raise ValueError(
+                f"{config.env} has {env_spec.measure_dim} measures but the grid has {len(config.grid_dims)} dims"
+            )
+        self.spec = PolicySpec(env_spec.obs_dim, env_spec.action_dim, config.hidden_sizes)
+        self.grid = GridSpec.unit(config.grid_dims)
+        self.evaluator = Evaluator(
+            config.env, self.spec, num_policies=config.batch_size, num_episodes=config.episodes,
+            episode_length=config.episode_length, backend=config.backend,
+        )
+        self.obs_stats = RunningObsStats(self.spec.obs_dim)
+        self.iteration = 0
+        self.evaluations = 0
+        self.elapsed = 0.0
+        self._build_pyribs(seed=config.seed, initial=initial_policies(self.spec, config.batch_size, config.seed))
+        if resume and self.checkpoint_path.exists():
+            self._restore(self.checkpoint_path)
+        elif resume:
+            log.warning("no checkpoint at %s: starting a new run", self.checkpoint_path)
+
+    # ------------------------------------------------------------------ pyribs objects
+    def _build_pyribs(self, seed: int, initial: np.ndarray | None) -> None:
+        from ribs.archives import GridArchive
+        from ribs.emitters import IsoLineEmitter
+        from ribs.schedulers import Scheduler
+
+        obs = self.spec.obs_dim
+        if not hasattr(self, "archive"):
+            self.archive = GridArchive(
+                solution_dim=self.spec.num_params,
+                dims=self.grid.dims,
+                ranges=self.grid.ranges,
+                seed=seed,
+                solution_dtype=np.float32,
+                extra_fields={
+                    "obs_mean": ((obs,), np.float32),
+                    "obs_var": ((obs,), np.float32),
+                    "traj_length": ((), np.int32),
+                    "eval_seed": ((), np.int64),
+                },
+            )
+        emitter = IsoLineEmitter(
+            self.archive,
+            iso_sigma=self.config.iso_sigma,
+            line_sigma=self.config.line_sigma,
+            x0=None if initial is not None else np.zeros(self.spec.num_params),
+            initial_solutions=initial,
+            batch_size=self.config.batch_size,
+            seed=seed,
+        )
+        self.scheduler = Scheduler(self.archive, [emitter])
+
+    def _restore(self, path: Path) -> None:
+        ckpt = load_archive(path, mmap=False)
+        state = ckpt.metadata.get("generator_state")
+        # A run may be extended (more iterations) or checkpoint more often; anything else changes its meaning.
+        free = ("iterations", "checkpoint_every")
+        saved = {k: v for k, v in (ckpt.metadata.get("generator_config") or {}).items() if k not in free}
+        wanted = {k: v for k, v in self.config.to_dict().items() if k not in free}
+        if state is None or saved != wanted:
+            raise ArchiveError(f"{path}: checkpoint was made with different settings; refusing to resume from it")
+        self.archive.add(
+            ckpt.params, ckpt.objectives, ckpt.measures,
+            obs_mean=ckpt.obs_mean, obs_var=ckpt.obs_var, traj_length=ckpt.traj_lengths,
+            eval_seed=ckpt.extras["eval_seed"],
+        )
+        self.iteration = int(state["iteration"])
+        self.evaluations = int(state["evaluations"])
+        self.elapsed = float(state["elapsed_s"])
+        self.obs_stats.load(state["obs_stats"])
+        # The archive is non-empty now, so the emitter mutates elites; reseed its stream for this point.
+        self._build_pyribs(seed=self.config.seed + 1_000 * self.iteration, initial=None)
+        log.info("resumed %s at iteration %d with %d elites", path, self.iteration, len(ckpt))
+
+    # ------------------------------------------------------------------ the loop
+    def step(self) -> None:
+        """One ask / evaluate / tell iteration."""
+        solutions = self.scheduler.ask().astype(np.float32)
+        if self.config.param_dtype == "float16":
+            # pyribs keeps the unrounded solutions; they round to these same values when the archive is written.
+            solutions = solutions.astype(np.float16).astype(np.float32)
+        b = len(solutions)
+        mean = np.broadcast_to(self.obs_stats.mean.astype(np.float32), (b, self.spec.obs_dim))
+        var = np.broadcast_to(self.obs_stats.var.astype(np.float32), (b, self.spec.obs_dim))
+        seed = _eval_seed(self.config.seed, self.iteration)
+        res = self.evaluator.evaluate(solutions, mean, var, seed=seed)
+        objective = res.objectives.copy()
+        measures = np.nan_to_num(res.measures, nan=0.0)
+        # A policy that blew up must not become an elite: score it below anything the archive holds.
+        objective[res.nonfinite] = -1e30
+        self.scheduler.tell(
+            objective,
+            measures,
+            obs_mean=np.array(mean),
+            obs_var=np.array(var),
+            traj_length=np.rint(res.episode_lengths.mean(1)).astype(np.int32),
+            eval_seed=np.full(b, seed, dtype=np.int64),
+        )
+        self.obs_stats.update(res.obs_count, res.obs_sum, res.obs_sumsq)
+        self.iteration += 1
+        self.evaluations += b
+
+    def run(self) -> Archive:
+        """Iterate up to ``config.iterations`` (counting iterations done before a resume), then write ``out``
+        (parameters stored as ``config.param_dtype``)."""
+        from tqdm.auto import tqdm
+
+        cfg = self.config
+        bar = tqdm(total=cfg.iterations, initial=self.iteration, disable=not self.progress, desc="MAP-Elites",
+                   unit="it", dynamic_ncols=True)
+        t0 = time.perf_counter() - self.elapsed
+        while self.iteration < cfg.iterations:
+            self.step()
+            self.elapsed = time.perf_counter() - t0
+            stats = self.archive.stats
+            bar.update(1)
+            bar.set_postfix(coverage=f"{stats.coverage:.3f}", qd=f"{self.qd_score():.4g}",
+                            best=f"{stats.obj_max if stats.obj_max is not None else float('nan'):.1f}")
+            if cfg.checkpoint_every and self.iteration % cfg.checkpoint_every == 0:
+                self.save(self.checkpoint_path, overwrite=True)
+        bar.close()
+        self.save(self.checkpoint_path, overwrite=True)
+        final = self.save(self.out, overwrite=True, param_dtype=cfg.param_dtype)
+        return final
+
+    def qd_score(self) -> float:
+        """PPGA-convention QD score of the current archive (objective + per-step offset x trajectory length)."""
+        if self.archive.empty:
+            return 0.0
+        d = self.archive.data(["objective", "traj_length"])
+        offset = QD_OFFSETS_PER_STEP.get(self.config.env, 0.0)
+        return float(np.sum(d["objective"].astype(np.float64) + offset * d["traj_length"]))
+
+    # ------------------------------------------------------------------ export
+    def to_archive(self) -> Archive:
+        """The current elites as an :class:`Archive`, ordered by grid cell."""
+        d = self.archive.data()
+        keep = d["objective"] > -1e29
+        order = np.argsort(d["index"][keep], kind="stable")
+
+        def pick(name: str) -> np.ndarray:
+            return np.asarray(d[name])[keep][order]
+
+        return Archive(
+            params=pick("solution").astype(np.float32),
+            measures=pick("measures").astype(np.float32),
+            objectives=pick("objective").astype(np.float32),
+            obs_mean=pick("obs_mean"),
+            obs_var=pick("obs_var"),
+            spec=self.spec,
+            grid=self.grid,
+            env=EnvInfo(self.config.env, self.config.backend, self.config.episode_length),
+            traj_lengths=pick("traj_length").astype(np.int32),
+            extras={"eval_seed": pick("eval_seed").astype(np.int64)},
+            metadata={
+                "generator": "lightning_pdiff MAP-Elites (pyribs GridArchive + IsoLineEmitter, Iso+LineDD)",
+                "generator_config": self.config.to_dict(),
+                "generator_state": {
+                    "iteration": self.iteration,
+                    "evaluations": self.evaluations,
+                    "elapsed_s": round(self.elapsed, 3),
+                    "obs_stats": self.obs_stats.state(),
+                },
+                "evaluation": {
+                    "episodes": self.config.episodes,
+                    "episode_length": self.config.episode_length,
+                    "deterministic": True,
+                    "objective": "mean return over the episodes",
+                    "measures": "mean per-foot contact fraction over the episodes",
+                    "reset_keys": "Evaluator(seed=extras['eval_seed']) of each elite",
+                },
+            },
+            source=str(self.out),
+        )
+
+    def save(self, path: Path, overwrite: bool = True, param_dtype: str = "float32") -> Archive:
+        archive = self.to_archive()
+        if len(archive):
+            save_archive(archive, path, overwrite=overwrite, param_dtype=param_dtype)  # type: ignore[arg-type]
+        return archive
+
+
+def generate(
+    env: str = "walker2d",
+    grid_dims: Sequence[int] = (25, 25),
+    out: str | Path = "archive.safetensors",
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    **kwargs: Any,
+) -> Archive:
+    """Run MAP-Elites with :class:`GeneratorConfig` settings and write the archive to ``out``."""
+    cfg = GeneratorConfig(env=env, grid_dims=tuple(grid_dims), **kwargs)
+    gen = ArchiveGenerator(cfg, out, resume=resume, overwrite=overwrite or resume, progress=progress)
+    return gen.run()

@@ -1,0 +1,96 @@
+"""The MAP-Elites generator: coverage rises, elites are reproducible, a killed run resumes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lightning_pdiff.archive import ArchiveError, load_archive
+from lightning_pdiff.qd.generator import ArchiveGenerator, GeneratorConfig, RunningObsStats
+
+# One small shape for every test here, so the rollout compiles once.
+CFG = GeneratorConfig(
+    env="walker2d", grid_dims=(10, 10), iterations=6, batch_size=8, episodes=2, episode_length=100,
+    seed=0, checkpoint_every=2, param_dtype="float16",
+)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen") / "a.safetensors"
+    gen = ArchiveGenerator(CFG, out, progress=False)
+    gen.step()
+    first = gen.archive.stats.coverage
+    gen.run()
+    return gen, first, out
+
+
+def test_coverage_rises_and_archive_records_how_it_was_made(finished):
+    gen, first, out = finished
+    archive = load_archive(out)
+    assert archive.coverage > first > 0
+    assert archive.env.name == "walker2d" and archive.env.backend == "spring" and archive.env.episode_length == 100
+    assert archive.metadata["generator_config"]["episodes"] == 2
+    assert archive.metadata["generator_state"]["evaluations"] == 6 * 8
+    assert len(np.unique(archive.extras["eval_seed"])) > 1  # fresh reset keys each iteration
+    assert archive.traj_lengths.max() <= 100
+
+
+def test_elites_reproduce_with_their_own_seeds_and_normalisers(finished):
+    """Stored float16 parameters, seeds and normalisers give back the stored objectives and measures."""
+    from lightning_pdiff.evaluation.evaluator import Evaluator
+
+    gen, _, out = finished
+    archive = load_archive(out)
+    ev = Evaluator("walker2d", archive.spec, num_policies=8, num_episodes=2, episode_length=100)
+    res = ev.evaluate(np.asarray(archive.params), archive.obs_mean, archive.obs_var, seed=archive.extras["eval_seed"])
+    # Batch positions differ from generation, which moves results slightly on CPU XLA (see evaluator docs).
+    np.testing.assert_allclose(res.objectives, archive.objectives, rtol=1e-3, atol=0.5)
+    np.testing.assert_allclose(res.measures, archive.measures, atol=0.02)
+
+
+def test_killed_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    out = tmp_path / "r.safetensors"
+    gen = ArchiveGenerator(CFG, out, progress=False)
+    real_step = gen.step
+
+    def dying_step():
+        if gen.iteration == 5:
+            raise KeyboardInterrupt
+        real_step()
+
+    monkeypatch.setattr(gen, "step", dying_step)
+    with pytest.raises(KeyboardInterrupt):
+        gen.run()
+    ckpt = gen.checkpoint_path
+    assert ckpt.exists() and not out.exists()
+    saved = load_archive(ckpt)
+    assert saved.metadata["generator_state"]["iteration"] == 4
+
+    resumed = ArchiveGenerator(CFG, out, resume=True, progress=False)
+    assert resumed.iteration == 4 and len(resumed.archive) == len(saved)
+    np.testing.assert_allclose(resumed.obs_stats.mean, saved.metadata["generator_state"]["obs_stats"]["mean"])
+    final = resumed.run()
+    assert resumed.iteration == 6 and resumed.evaluations == 6 * 8
+    assert len(final) >= len(saved)  # MAP-Elites never loses a cell
+    assert load_archive(out).metadata["generator_state"]["iteration"] == 6
+
+
+def test_resume_refuses_a_checkpoint_with_other_settings(tmp_path, finished):
+    gen, _, out = finished
+    other = dataclasses.replace(CFG, seed=1)
+    with pytest.raises(ArchiveError, match="different settings"):
+        ArchiveGenerator(other, out.with_name("a.safetensors"), resume=True, overwrite=True, progress=False)
+
+
+def test_running_obs_stats_merge_matches_numpy():
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(2.0, 3.0, (n, 4)) for n in (10, 50, 7)]
+    stats = RunningObsStats(4)
+    for c in chunks:
+        stats.update(np.array([len(c)]), c.sum(0, keepdims=True), (c**2).sum(0, keepdims=True))
+    allx = np.concatenate(chunks)
+    np.testing.assert_allclose(stats.mean, allx.mean(0))
+    np.testing.assert_allclose(stats.var, allx.var(0))
