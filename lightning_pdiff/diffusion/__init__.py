@@ -1,0 +1,27 @@
+"""Noise schedules and samplers (DDPM, DDIM) for the latent diffusion model; see :mod:`.schedulers`."""
+
+from lightning_pdiff.diffusion.schedulers import (
+    BetaSchedule,
+    DDIMScheduler,
+    DDPMScheduler,
+    Denoiser,
+    NoiseSchedule,
+    PredictionType,
+    Sampler,
+    SchedulerOutput,
+    make_betas,
+    sample_loop,
+)
+
+__all__ = [
+    "BetaSchedule",
+    "DDIMScheduler",
+    "DDPMScheduler",
+    "Denoiser",
+    "NoiseSchedule",
+    "PredictionType",
+    "Sampler",
+    "SchedulerOutput",
+    "make_betas",
+    "sample_loop",
+]

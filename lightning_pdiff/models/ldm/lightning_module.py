@@ -1,0 +1,414 @@
+"""LightningModule training the latent diffusion model on a :class:`~lightning_pdiff.data.LatentDataModule`.
+
+The policy VAE comes from a trained checkpoint and stays frozen: its posterior means are the diffusion model's
+data, and its decoder turns sampled latents back into policies. Everything sampling needs (VAE weights and
+normaliser, latent scale, UNet, conditioner, schedule arguments) is saved in this module's checkpoint, so
+``LatentDiffusionModule.load_from_checkpoint(path).generate(...)`` works without the VAE file or the archive.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any, Literal
+
+import lightning as L
+import numpy as np
+import torch
+
+from lightning_pdiff.archive.spec import PolicySpec
+from lightning_pdiff.data.datamodules import ArchiveDataModule
+from lightning_pdiff.diffusion.schedulers import BetaSchedule, DDPMScheduler, PredictionType
+from lightning_pdiff.models.ldm.conditioners import (
+    DEFAULT_TEXT_ENCODER,
+    Conditioner,
+    MeasureConditioner,
+    TextConditioner,
+)
+from lightning_pdiff.models.ldm.unet import ConditionalUNet, LatentDiffusion
+from lightning_pdiff.models.protocols import GeneratedPolicies
+from lightning_pdiff.models.vae.lightning_module import VAEModule
+from lightning_pdiff.models.vae.torch_model import PolicyVAE
+
+Batch = Mapping[str, Any]
+
+
+class LatentDiffusionModule(L.LightningModule):
+    """Latent diffusion over a frozen policy VAE, conditioned on measures or text labels.
+
+    Latents: at the start of fitting the VAE encodes the training (and validation) elites once, taking posterior
+    means, and keeps them in memory (``cache_latents``; 64 floats per elite); with ``cache_latents=False`` each
+    batch is encoded as it comes. The latent scale factor ``1 / std`` is computed over the whole training split
+    (the research code used one batch of 32) and saved in the checkpoint.
+
+    Classifier-free guidance: a ``cond_dropout`` share of training conditions is replaced by a learned null
+    condition. The model counts the optimisation passes that trained it and refuses ``guidance_scale != 1`` when
+    there were none.
+
+    Logged: ``train/loss``, ``val/loss`` (validation draws its steps and noise from a seeded generator, so the
+    value is comparable across epochs).
+
+    Args:
+        vae_checkpoint: Checkpoint of a trained :class:`~lightning_pdiff.models.vae.VAEModule`.
+        conditioning: ``"measures"`` (batch key ``measures``) or ``"text"`` (batch key ``label``).
+        measure_dim: Number of measures (measure conditioning).
+        model_channels: UNet base width (paper: 64).
+        channel_mult: UNet width multipliers per level (paper: (1, 2, 4)).
+        num_res_blocks: ResBlocks per level (paper: 1).
+        num_heads: Attention heads (paper: 4).
+        d_cond: Condition token size (paper: 256).
+        norm_groups: GroupNorm groups of the UNet.
+        transformer_depth: Transformer blocks in the UNet middle (paper: 1).
+        dropout: Dropout in the UNet ResBlocks.
+        measure_hidden: Hidden width of the measure encoder (paper: 256).
+        num_train_steps: Diffusion steps ``T`` (paper: 600).
+        beta_schedule: ``"cosine"`` (paper) or ``"linear"``.
+        beta_start: First beta of the linear schedule.
+        beta_end: Last beta of the linear schedule.
+        prediction_type: ``"epsilon"`` (paper), ``"sample"`` or ``"v_prediction"``.
+        cond_dropout: Share of training conditions replaced by the null condition (0: no guidance possible).
+        lr: AdamW learning rate of the UNet and conditioner heads (paper: 1e-3).
+        weight_decay: AdamW weight decay.
+        text_encoder: Hub id or local folder of the text encoder (text conditioning); see
+            :class:`~lightning_pdiff.models.ldm.conditioners.TextConditioner`.
+        text_encoder_config: ``T5Config`` arguments for a random text encoder instead (tests, smoke runs).
+        text_lr: Learning rate of the text encoder, fine-tuned end to end.
+        text_max_length: Longest tokenised label.
+        local_files_only: Load the text encoder without touching the network.
+        cache_latents: Encode the elites once at the start of fitting (else per batch).
+        encode_batch_size: Elites per VAE pass when encoding the archive.
+        num_sampling_steps: Default DDIM steps of :meth:`generate` (paper: 100).
+        eta: Default DDIM eta of :meth:`generate` (paper: 0).
+        guidance_scale: Default classifier-free guidance scale of :meth:`generate`.
+        vae_hparams: Filled in from ``vae_checkpoint`` and saved, so a checkpoint of this module rebuilds the
+            VAE without the VAE file (its weights are in this module's state). Leave unset.
+    """
+
+    def __init__(
+        self,
+        vae_checkpoint: str,
+        conditioning: Literal["measures", "text"] = "measures",
+        measure_dim: int = 2,
+        model_channels: int = 64,
+        channel_mult: tuple[int, ...] = (1, 2, 4),
+        num_res_blocks: int = 1,
+        num_heads: int = 4,
+        d_cond: int = 256,
+        norm_groups: int = 32,
+        transformer_depth: int = 1,
+        dropout: float = 0.0,
+        measure_hidden: int = 256,
+        num_train_steps: int = 600,
+        beta_schedule: BetaSchedule = "cosine",
+        beta_start: float = 1e-4,
+        beta_end: float = 0.02,
+        prediction_type: PredictionType = "epsilon",
+        cond_dropout: float = 0.1,
+        lr: float = 1e-3,
+        weight_decay: float = 0.01,
+        text_encoder: str = DEFAULT_TEXT_ENCODER,
+        text_encoder_config: dict[str, Any] | None = None,
+        text_lr: float = 1e-4,
+        text_max_length: int = 64,
+        local_files_only: bool = False,
+        cache_latents: bool = True,
+        encode_batch_size: int = 512,
+        num_sampling_steps: int = 100,
+        eta: float = 0.0,
+        guidance_scale: float = 1.0,
+        vae_hparams: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        if conditioning not in ("measures", "text"):
+            raise ValueError(f"conditioning must be 'measures' or 'text', got {conditioning!r}")
+        if vae_hparams is None:
+            vae_module = VAEModule.load_from_checkpoint(vae_checkpoint, map_location="cpu")
+            # Private keys (e.g. LightningCLI's instantiator) are not constructor arguments.
+            vae_hparams = {k: v for k, v in vae_module.hparams.items() if not k.startswith("_")}
+            self.hparams["vae_hparams"] = vae_hparams
+        else:
+            vae_module = VAEModule(**vae_hparams)
+        self.vae: PolicyVAE = vae_module.vae
+        self.vae.requires_grad_(False)
+        self.vae.eval()
+        shape = tuple(self.vae.latent_shape)
+        if len(shape) != 3 or shape[1] != shape[2]:
+            raise ValueError(f"the UNet needs square (C, H, H) latents; the VAE's latent shape is {shape}")
+        self.latent_shape: tuple[int, int, int] = (shape[0], shape[1], shape[2])
+
+        conditioner: Conditioner
+        if conditioning == "measures":
+            conditioner = MeasureConditioner(measure_dim, d_cond, measure_hidden)
+        else:
+            conditioner = TextConditioner(text_encoder, d_cond, text_max_length, text_encoder_config, local_files_only)
+        unet = ConditionalUNet(
+            in_channels=shape[0],
+            sample_size=shape[1],
+            model_channels=model_channels,
+            channel_mult=channel_mult,
+            num_res_blocks=num_res_blocks,
+            num_heads=num_heads,
+            d_cond=d_cond,
+            norm_groups=norm_groups,
+            transformer_depth=transformer_depth,
+            dropout=dropout,
+        )
+        schedule = DDPMScheduler(num_train_steps, beta_schedule, beta_start, beta_end, prediction_type)
+        self.diffusion = LatentDiffusion(unet, conditioner, schedule, cond_dropout)
+        # NaN until fitted: multiplies VAE latents into the unit-variance units the UNet is trained on.
+        self.register_buffer("latent_scale", torch.tensor(float("nan")))
+        self._latent_cache: torch.Tensor | None = None
+
+    latent_scale: torch.Tensor
+
+    # ------------------------------------------------------------------ facts
+    @property
+    def policy_spec(self) -> PolicySpec:
+        return self.vae.spec
+
+    @property
+    def conditioner(self) -> Conditioner:
+        return self.diffusion.conditioner
+
+    @property
+    def unet(self) -> ConditionalUNet:
+        return self.diffusion.unet
+
+    def train(self, mode: bool = True) -> "LatentDiffusionModule":
+        super().train(mode)
+        self.vae.eval()  # frozen: BatchNorm statistics must not move
+        return self
+
+    # ------------------------------------------------------------------ latents
+    def _check_data(self, datamodule: Any) -> ArchiveDataModule:
+        if not isinstance(datamodule, ArchiveDataModule):
+            raise TypeError(
+                "LatentDiffusionModule needs an ArchiveDataModule (e.g. LatentDataModule) to encode the archive, got "
+                f"{type(datamodule).__name__}"
+            )
+        if datamodule.policy_spec != self.policy_spec:
+            raise ValueError(
+                f"the archive's policies ({datamodule.policy_spec.describe()}) differ from the VAE's "
+                f"({self.policy_spec.describe()})"
+            )
+        if self.hparams.conditioning == "measures" and datamodule.measure_dim != self.hparams.measure_dim:
+            raise ValueError(
+                f"the archive has {datamodule.measure_dim} measures but the model was built for "
+                f"measure_dim={self.hparams.measure_dim}"
+            )
+        if self.hparams.conditioning == "text" and not datamodule.with_labels:
+            raise ValueError("text conditioning needs a LatentDataModule with use_labels=True")
+        return datamodule
+
+    def _encode_rows(
+        self, datamodule: ArchiveDataModule, rows: np.ndarray
+    ) -> Iterator[tuple[np.ndarray, torch.Tensor]]:
+        """``(rows, posterior means (n, C, H, W))`` chunk by chunk, rows read in sorted order (memmap friendly)."""
+        archive = datamodule.archive
+        rows = np.sort(np.asarray(rows))
+        step = self.hparams.encode_batch_size
+        for s in range(0, len(rows), step):
+            r = rows[s : s + step]
+            params, obs_mean, obs_var = (
+                torch.from_numpy(np.asarray(a[r], dtype=np.float32)).to(self.device)
+                for a in (archive.params, archive.obs_mean, archive.obs_var)
+            )
+            mean, _ = self.vae.encode(params, obs_mean, obs_var)
+            yield r, mean
+
+    @torch.no_grad()
+    def prepare_latents(self, datamodule: ArchiveDataModule) -> None:
+        """Fit the latent scale over the training split (unless already set, e.g. from a checkpoint) and, with
+        ``cache_latents``, encode the training and validation elites once. Called when fitting starts."""
+        dm = self._check_data(datamodule)
+        need_scale = not bool(torch.isfinite(self.latent_scale))
+        need_cache = self.hparams.cache_latents and self._latent_cache is None
+        if not (need_scale or need_cache):
+            return
+        rows = np.union1d(dm.train_indices, dm.val_indices) if need_cache else np.asarray(dm.train_indices)
+        cache = None
+        if need_cache:
+            cache = torch.full((len(dm.archive), *self.latent_shape), float("nan"), device=self.device)
+        total = torch.zeros((), dtype=torch.float64, device=self.device)
+        total_sq = torch.zeros((), dtype=torch.float64, device=self.device)
+        count = 0
+        for r, mean in self._encode_rows(dm, rows):
+            if cache is not None:
+                cache[torch.from_numpy(r).to(self.device)] = mean
+            in_train = torch.from_numpy(np.isin(r, dm.train_indices)).to(self.device)
+            m = mean[in_train].double()
+            total += m.sum()
+            total_sq += m.square().sum()
+            count += m.numel()
+        if need_scale:
+            var = total_sq / count - (total / count) ** 2
+            std = float(var.clamp_min(0.0).sqrt())
+            if not std > 1e-12:
+                raise RuntimeError(
+                    "the VAE maps every training elite to the same latent; the latent scale is undefined"
+                )
+            self.latent_scale.fill_(1.0 / std)
+        self._latent_cache = cache
+
+    def on_fit_start(self) -> None:
+        self.prepare_latents(self.trainer.datamodule)
+
+    def batch_latents(self, batch: Batch) -> torch.Tensor:
+        """Scaled posterior-mean latents ``(B, C, H, W)`` of a batch's elites."""
+        if self.hparams.cache_latents:
+            if self._latent_cache is None:
+                self.prepare_latents(self.trainer.datamodule)
+            assert self._latent_cache is not None
+            z = self._latent_cache[batch["index"].to(self._latent_cache.device)]
+            if not bool(torch.isfinite(z).all()):
+                raise RuntimeError("a batch holds elites outside the encoded train/val split")
+        else:
+            with torch.no_grad():
+                z, _ = self.vae.encode(batch["params"], batch["obs_mean"], batch["obs_var"])
+        return z * self.latent_scale
+
+    # ------------------------------------------------------------------ training
+    def _conditions(self, batch: Batch) -> Any:
+        return batch[self.conditioner.batch_key]
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        z = self.batch_latents(batch)
+        loss = self.diffusion.loss(z, self._conditions(batch))
+        self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=z.shape[0])
+        return loss
+
+    def _eval_loss(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        z = self.batch_latents(batch)
+        generator = torch.Generator().manual_seed(batch_idx)
+        return self.diffusion.loss(z, self._conditions(batch), generator=generator)
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        loss = self._eval_loss(batch, batch_idx)
+        self.log("val/loss", loss, on_epoch=True, prog_bar=True, batch_size=len(batch["index"]), sync_dist=True)
+
+    def test_step(self, batch: Batch, batch_idx: int) -> None:
+        loss = self._eval_loss(batch, batch_idx)
+        self.log("test/loss", loss, on_epoch=True, batch_size=len(batch["index"]), sync_dist=True)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        text_params = []
+        if isinstance(self.conditioner, TextConditioner):
+            text_params = list(self.conditioner.encoder.parameters())
+        text_ids = {id(p) for p in text_params}
+        main = [p for p in self.diffusion.parameters() if id(p) not in text_ids]
+        groups: list[dict[str, Any]] = [{"params": main, "lr": self.hparams.lr}]
+        if text_params:
+            groups.append({"params": text_params, "lr": self.hparams.text_lr})
+        # The fused kernel is several times faster than the per-tensor loop on CPU, where the step is a large
+        # share of a training step.
+        fused = self.device.type in ("cpu", "cuda")
+        return torch.optim.AdamW(groups, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay, fused=fused)
+
+    # ------------------------------------------------------------------ sampling
+    def _raw_conditions(
+        self, measures: torch.Tensor | np.ndarray | Sequence[Sequence[float]] | None, texts: Sequence[str] | None
+    ) -> torch.Tensor | list[str]:
+        if self.hparams.conditioning == "measures":
+            if measures is None or texts is not None:
+                raise ValueError("this model is conditioned on measures: pass measures=(B, k) and no texts")
+            m = torch.as_tensor(measures if torch.is_tensor(measures) else np.asarray(measures, dtype=np.float32))
+            m = m.to(self.device, torch.float32)
+            if m.dim() != 2 or m.shape[1] != self.hparams.measure_dim:
+                raise ValueError(f"measures must have shape (B, {self.hparams.measure_dim}), got {tuple(m.shape)}")
+            return m
+        if texts is None or measures is not None:
+            raise ValueError("this model is conditioned on text: pass texts=[...] and no measures")
+        if isinstance(texts, str):
+            raise TypeError("texts must be a list of strings, not one string")
+        return list(texts)
+
+    @contextlib.contextmanager
+    def _eval_mode(self) -> Iterator[None]:
+        was_training = self.training
+        self.eval()
+        try:
+            yield
+        finally:
+            self.train(was_training)
+
+    @torch.no_grad()
+    def sample_latents(
+        self,
+        measures: torch.Tensor | np.ndarray | Sequence[Sequence[float]] | None = None,
+        texts: Sequence[str] | None = None,
+        guidance_scale: float | None = None,
+        num_steps: int | None = None,
+        eta: float | None = None,
+        seed: int | None = 0,
+        batch_size: int = 1024,
+    ) -> torch.Tensor:
+        """Sample VAE latents for conditions (arguments as :meth:`generate`).
+
+        Returns:
+            ``(B, C, H, W)`` latents in the VAE's units (the scale factor divided back out).
+        """
+        if not bool(torch.isfinite(self.latent_scale)):
+            raise RuntimeError("the latent scale is not fitted: train the model (or call prepare_latents) first")
+        conditions = self._raw_conditions(measures, texts)
+        gs = self.hparams.guidance_scale if guidance_scale is None else guidance_scale
+        steps = self.hparams.num_sampling_steps if num_steps is None else num_steps
+        eta = self.hparams.eta if eta is None else eta
+        # A CPU generator: the same seed gives the same noise on every device.
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        chunks = []
+        with self._eval_mode():
+            for s in range(0, len(conditions), batch_size):
+                chunk = conditions[s : s + batch_size]
+                chunks.append(self.diffusion.sample(chunk, self.latent_shape, gs, steps, eta, generator))
+        return torch.cat(chunks) / self.latent_scale
+
+    @torch.no_grad()
+    def generate(
+        self,
+        measures: torch.Tensor | np.ndarray | Sequence[Sequence[float]] | None = None,
+        texts: Sequence[str] | None = None,
+        guidance_scale: float | None = None,
+        num_steps: int | None = None,
+        seed: int | None = 0,
+        eta: float | None = None,
+        batch_size: int = 1024,
+    ) -> GeneratedPolicies:
+        """Generate one policy per condition: DDIM in latent space, then the VAE decoder.
+
+        Args:
+            measures: ``(B, k)`` target measures (measure-conditioned models).
+            texts: ``B`` text labels (text-conditioned models).
+            guidance_scale: Classifier-free guidance scale (default: the ``guidance_scale`` hyperparameter).
+            num_steps: DDIM steps (default: ``num_sampling_steps``).
+            seed: Seed of the sampling noise (None: fresh randomness). The same seed, conditions and settings
+                give the same policies.
+            eta: DDIM eta (default: the ``eta`` hyperparameter).
+            batch_size: Conditions per sampling pass.
+
+        Returns:
+            Flat PPGA-layout parameters ``(B, P)`` with obs means and variances ``(B, obs)``, archive units.
+        """
+        latents = self.sample_latents(measures, texts, guidance_scale, num_steps, eta, seed, batch_size)
+        parts = [self.vae.decode(z) for z in latents.split(batch_size)]
+        params, obs_mean, obs_var = (torch.cat(p) for p in zip(*parts))
+        return GeneratedPolicies(params, obs_mean, obs_var)
+
+    def rollout_policies(
+        self, elites: Mapping[str, Any], seed: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One generated policy per elite, conditioned on its measures or its label (for the rollout callback).
+
+        Args:
+            elites: A batch in the DataModules' format (``measures``; ``label`` for text conditioning).
+            seed: Sampling seed.
+
+        Returns:
+            ``(params (m, P), obs_mean (m, obs), obs_var (m, obs))`` in archive units.
+        """
+        conditions = elites[self.conditioner.batch_key]
+        if self.hparams.conditioning == "measures":
+            out = self.generate(measures=conditions, seed=seed)
+        else:
+            out = self.generate(texts=conditions, seed=seed)
+        return out.params, out.obs_mean, out.obs_var

@@ -1,0 +1,256 @@
+"""The latent diffusion model: the UNet, learning a toy conditional latent distribution, classifier-free
+guidance, and the LightningModule over a frozen VAE (latent scale, checkpoint, generate)."""
+
+from __future__ import annotations
+
+import shutil
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from lightning_pdiff.archive import PolicySpec, save_archive
+from lightning_pdiff.data import LatentDataModule, PolicyDataModule
+from lightning_pdiff.diffusion import DDPMScheduler
+from lightning_pdiff.models.ldm import (
+    Condition,
+    ConditionalUNet,
+    LatentDiffusion,
+    LatentDiffusionModule,
+    MapLinear,
+    MeasureConditioner,
+)
+from lightning_pdiff.models.protocols import GeneratedPolicies, PolicyGenerator
+from lightning_pdiff.models.vae import VAEModule
+from lightning_pdiff.testing.fixtures import make_archive
+
+TINY_T5 = dict(vocab_size=384, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4)
+TINY_UNET = dict(model_channels=8, channel_mult=(1, 2), norm_groups=4, num_heads=2, d_cond=16)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Tiny tensors: a second OpenMP thread only adds synchronisation, which on a shared 2-core machine makes
+    # training steps several times slower.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _trainer(max_steps: int) -> L.Trainer:
+    return L.Trainer(
+        max_steps=max_steps,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=1,
+        deterministic=True,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- the network
+def test_unet_shapes_paper_sizes_and_mask():
+    unet = ConditionalUNet()  # paper sizes on the (4, 4, 4) latent
+    assert sum(p.numel() for p in unet.parameters()) == 4_024_964
+    assert isinstance(unet.mid_in.in_layers[2], MapLinear)  # the 1x1 level is dense
+    x, t = torch.randn(3, 4, 4, 4), torch.tensor([0, 10, 599])
+    tokens = torch.randn(3, 5, 256)
+    full = Condition(tokens, torch.ones(3, 5, dtype=torch.bool))
+    # Zero-initialised output layer: an untrained network predicts zero noise.
+    assert torch.equal(unet(x, t, full), torch.zeros_like(x))
+    torch.nn.init.normal_(unet.out[-1].weight, std=0.1)
+    torch.nn.init.normal_(unet.mid_attn.proj_out.weight, std=0.1)
+    out = unet(x, t, full)
+    assert out.shape == x.shape
+    # Masked tokens are ignored whatever they hold; unmasked ones are not.
+    mask = torch.tensor([[True, True, False, False, False]] * 3)
+    changed = tokens.clone()
+    changed[:, 2:] = 100.0
+    torch.testing.assert_close(unet(x, t, Condition(tokens, mask)), unet(x, t, Condition(changed, mask)))
+    assert not torch.allclose(unet(x, t, Condition(tokens, mask)), out)
+    with pytest.raises(ValueError, match="cannot be halved"):
+        ConditionalUNet(sample_size=4, channel_mult=(1, 2, 4, 8))
+    with pytest.raises(ValueError, match="expected latents"):
+        unet(torch.randn(3, 4, 8, 8), t, full)
+
+
+# ---------------------------------------------------------------------------------------------- toy problem
+def _toy_latents(measures: torch.Tensor) -> torch.Tensor:
+    """A fixed smooth map from 2-D measures to (4, 4, 4) latents."""
+    g = torch.Generator().manual_seed(0)
+    w, b = torch.randn(64, 2, generator=g) * 1.5, torch.randn(64, generator=g) * 0.5
+    return (torch.tanh(measures @ w.T + b) * 1.5).view(-1, 4, 4, 4)
+
+
+def _train_toy(cond_dropout: float, steps: int) -> tuple[LatentDiffusion, torch.Tensor]:
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(1)
+    train_m = torch.rand(512, 2, generator=g)
+    z = _toy_latents(train_m)
+    scale = 1.0 / z.std()
+    model = LatentDiffusion(
+        ConditionalUNet(4, 4, model_channels=8, channel_mult=(1, 2), num_heads=2, d_cond=32, norm_groups=4),
+        MeasureConditioner(2, d_cond=32, hidden=64),
+        # Clean-sample prediction learns this toy in a few hundred steps; epsilon prediction (the paper's) needs
+        # far longer before its high-noise outputs are accurate enough for DDIM.
+        DDPMScheduler(200, "cosine", prediction_type="sample"),
+        cond_dropout=cond_dropout,
+    )
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, fused=True)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 3e-3, total_steps=steps, pct_start=0.1)
+    model.train()
+    for _ in range(steps):
+        idx = torch.randint(0, len(train_m), (64,), generator=g)
+        loss = model.loss(z[idx] * scale, train_m[idx], generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    model.eval()
+    return model, scale
+
+
+@pytest.fixture(scope="module")
+def toy_model() -> tuple[LatentDiffusion, torch.Tensor]:
+    return _train_toy(cond_dropout=0.2, steps=300)
+
+
+def test_ldm_learns_a_toy_conditional_latent_distribution(toy_model):
+    model, scale = toy_model
+    held_out = torch.rand(32, 2, generator=torch.Generator().manual_seed(99))
+    truth = _toy_latents(held_out)
+    sample = model.sample(held_out, (4, 4, 4), num_steps=50, generator=torch.Generator().manual_seed(0)) / scale
+    rmse = (sample - truth).pow(2).mean().sqrt().item()
+    spread = (truth - _toy_latents(torch.rand(512, 2, generator=torch.Generator().manual_seed(1))).mean(0))
+    spread_rms = spread.pow(2).mean().sqrt().item()
+    # Measured: RMSE 0.11 on held-out conditions, against an RMS spread of 0.44 across conditions.
+    assert rmse < 0.25 and rmse < spread_rms / 2
+
+
+def test_guidance_uses_the_trained_null_condition(toy_model):
+    model, scale = toy_model
+    assert model.null_condition_trained
+    one = torch.rand(1, 2, generator=torch.Generator().manual_seed(7)).expand(32, 2)
+
+    def draws(scale_: float) -> torch.Tensor:
+        return model.sample(one, (4, 4, 4), scale_, 30, generator=torch.Generator().manual_seed(3)) / scale
+
+    # Guidance 0 is the unconditional model: it learned the spread of all latents; the condition pins them down
+    # (measured RMS spread over 32 seeds: 0.34 unconditional, 0.05 conditional, 0.02 with guidance 3).
+    spread = {s: draws(s).std(0).pow(2).mean().sqrt().item() for s in (0.0, 1.0)}
+    assert spread[0.0] > 0.15 and spread[1.0] < spread[0.0] / 3
+    assert not torch.allclose(draws(3.0), draws(1.0), atol=1e-3)
+
+
+def test_guidance_is_refused_when_the_null_condition_was_never_trained():
+    model, _ = _train_toy(cond_dropout=0.0, steps=3)
+    assert int(model.null_condition_updates) == 0
+    with pytest.raises(RuntimeError, match="null condition"):
+        model.sample(torch.rand(2, 2), (4, 4, 4), guidance_scale=2.0, num_steps=5)
+    # Without guidance it samples, and the same generator seed gives the same latents.
+    a = model.sample(torch.rand(2, 2, generator=torch.Generator().manual_seed(0)), (4, 4, 4), 1.0, 5,
+                     generator=torch.Generator().manual_seed(1))
+    b = model.sample(torch.rand(2, 2, generator=torch.Generator().manual_seed(0)), (4, 4, 4), 1.0, 5,
+                     generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------------------------------------- LightningModule
+@pytest.fixture(scope="module")
+def ldm_data(tmp_path_factory):
+    """A tiny labelled archive and a VAE checkpoint trained on it for a few steps."""
+    d = tmp_path_factory.mktemp("ldm")
+    spec = PolicySpec(obs_dim=5, action_dim=2, hidden_sizes=(16, 16))
+    archive = make_archive(48, spec=spec, grid_dims=(10, 10), seed=0, labels=True)
+    archive_path = save_archive(archive, d / "a.safetensors")
+    vae = VAEModule.from_spec(spec, ghn_hidden=8, encoder_hidden=16, encoder_channels=4)
+    trainer = _trainer(3)
+    trainer.fit(vae, PolicyDataModule(str(archive_path), batch_size=16))
+    trainer.save_checkpoint(d / "vae.ckpt")
+    return archive_path, d / "vae.ckpt"
+
+
+@pytest.fixture(scope="module")
+def fitted_ldm(ldm_data, tmp_path_factory):
+    archive_path, vae_ckpt = ldm_data
+    # A private copy of the VAE file, deleted below: the LDM checkpoint must not need it.
+    d = tmp_path_factory.mktemp("ldm_fit")
+    own_vae = shutil.copy(vae_ckpt, d / "vae_copy.ckpt")
+    model = LatentDiffusionModule(str(own_vae), measure_dim=2, measure_hidden=16, num_train_steps=100, **TINY_UNET)
+    dm = LatentDataModule(str(archive_path), batch_size=16)
+    trainer = _trainer(12)
+    trainer.fit(model, dm)
+    trainer.save_checkpoint(d / "ldm.ckpt")
+    (d / "vae_copy.ckpt").unlink()
+    return model, dm, d / "ldm.ckpt"
+
+
+def test_vae_stays_frozen_and_latent_scale_covers_the_whole_training_split(fitted_ldm, ldm_data):
+    model, dm, _ = fitted_ldm
+    original = VAEModule.load_from_checkpoint(ldm_data[1], map_location="cpu").vae
+    for (name, a), b in zip(original.state_dict().items(), model.vae.state_dict().values()):
+        assert torch.equal(a, b), name  # weights and BatchNorm statistics untouched
+    assert all(not p.requires_grad for p in model.vae.parameters())
+    rows = np.sort(dm.train_indices)
+    a = dm.archive
+    with torch.no_grad():
+        mean, _ = original.encode(
+            *(torch.from_numpy(np.asarray(x[rows], dtype=np.float32)) for x in (a.params, a.obs_mean, a.obs_var))
+        )
+    expected = 1.0 / mean.double().std(unbiased=False).item()
+    assert model.latent_scale.item() == pytest.approx(expected, rel=1e-5)
+    assert len(rows) == 43  # every training elite, not one batch of 16
+
+
+def test_checkpoint_generates_the_same_policies_without_the_vae_file(fitted_ldm):
+    model, dm, ckpt = fitted_ldm
+    loaded = LatentDiffusionModule.load_from_checkpoint(ckpt, map_location="cpu")
+    assert loaded.latent_scale.item() == model.latent_scale.item()
+    assert int(loaded.diffusion.null_condition_updates) == int(model.diffusion.null_condition_updates) > 0
+    measures = torch.tensor(dm.archive.measures[:5])
+    a = model.generate(measures=measures, num_steps=10, seed=3)
+    b = loaded.generate(measures=measures, num_steps=10, seed=3)
+    assert isinstance(a, GeneratedPolicies) and isinstance(loaded, PolicyGenerator)
+    assert a.params.shape == (5, dm.policy_spec.num_params) and a.obs_mean.shape == a.obs_var.shape == (5, 5)
+    assert torch.equal(a.params, b.params) and torch.equal(a.obs_var, b.obs_var)
+    assert bool((a.obs_var >= 0).all())
+    c = model.generate(measures=measures, num_steps=10, seed=4)
+    assert not torch.allclose(a.params, c.params)
+    # Guidance runs (the null condition was trained) and changes the result.
+    g = model.generate(measures=measures, num_steps=10, seed=3, guidance_scale=3.0)
+    assert not torch.allclose(g.params, a.params)
+    with pytest.raises(ValueError, match="conditioned on measures"):
+        model.generate(texts=["walk"])
+    # The rollout callback's entry point gives the same policies as generate() for the same seed.
+    params, _, obs_var = model.rollout_policies({"measures": measures}, seed=3)
+    assert torch.equal(params, model.generate(measures=measures, seed=3).params) and obs_var.shape == (5, 5)
+
+
+def test_per_batch_encoding_matches_the_cache(fitted_ldm, ldm_data):
+    model, dm, _ = fitted_ldm
+    per_batch = LatentDiffusionModule(str(ldm_data[1]), cache_latents=False, measure_hidden=16, **TINY_UNET)
+    per_batch.latent_scale.copy_(model.latent_scale)
+    batch = next(iter(dm.train_dataloader()))
+    torch.testing.assert_close(per_batch.batch_latents(batch), model.batch_latents(batch), atol=1e-6, rtol=1e-5)
+
+
+def test_text_conditioned_module_trains_its_encoder_with_its_own_learning_rate(ldm_data):
+    archive_path, vae_ckpt = ldm_data
+    model = LatentDiffusionModule(
+        str(vae_ckpt), conditioning="text", text_encoder_config=TINY_T5, text_lr=5e-4, num_train_steps=50, **TINY_UNET
+    )
+    before = {k: v.clone() for k, v in model.conditioner.encoder.state_dict().items()}
+    trainer = _trainer(3)
+    trainer.fit(model, LatentDataModule(str(archive_path), batch_size=16, use_labels=True))
+    groups = trainer.optimizers[0].param_groups
+    assert [g["lr"] for g in groups] == [1e-3, 5e-4]
+    after = model.conditioner.encoder.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # fine-tuned end to end
+    out = model.generate(texts=["walk", "hop on one foot"], num_steps=5)
+    assert out.params.shape == (2, model.policy_spec.num_params)
+    with pytest.raises(ValueError, match="conditioned on text"):
+        model.generate(measures=torch.rand(2, 2))
