@@ -1,16 +1,40 @@
-"""LightningCLI in subclass mode: ``pdiff fit --config conf/...``."""
+"""LightningCLI in subclass mode: ``pdiff fit --config conf/<env>/vae.yaml``.
+
+Any LightningModule / LightningDataModule class path is accepted. The data module's facts (policy spec,
+measure dim) are linked into the model at instantiation, so a config never repeats what the archive already
+says; a model that has no such argument simply does not receive it. Configs use omegaconf interpolation
+(``${...}``) within a file; the resolved config is saved in the log folder as ``config.yaml``.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import lightning as L
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+
+#: ``model.init_args.<name>`` receives ``compute(datamodule)`` at instantiation.
+DATA_LINKS = {
+    "obs_dim": lambda dm: dm.policy_spec.obs_dim,
+    "action_dim": lambda dm: dm.policy_spec.action_dim,
+    "hidden_sizes": lambda dm: tuple(dm.policy_spec.hidden_sizes),
+    "activation": lambda dm: dm.policy_spec.activation,
+    "has_logstd": lambda dm: dm.policy_spec.has_logstd,
+    "measure_dim": lambda dm: dm.measure_dim,
+}
+
+
+class PdiffCLI(LightningCLI):
+    """LightningCLI with the data -> model links of this project."""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        for name, compute in DATA_LINKS.items():
+            parser.link_arguments("data", f"model.init_args.{name}", compute_fn=compute, apply_on="instantiate")
 
 
 def build_cli(args: Sequence[str] | None = None, run: bool = True) -> LightningCLI:
-    """Build (and by default run) the training CLI; any LightningModule/DataModule class path is accepted."""
-    return LightningCLI(
+    """Build (and by default run) the training CLI."""
+    return PdiffCLI(
         L.LightningModule,
         L.LightningDataModule,
         subclass_mode_model=True,

@@ -1,0 +1,55 @@
+# Quickstart LDM: the walker2d measure-conditioned LDM sized for a 2-core CPU (a few minutes). Paper UNet and
+# schedule; more epochs than steps would suggest (tiny archive), rollouts of a 25-region CVT subset with 4
+# episodes every 50 epochs. `pdiff quickstart` passes the VAE checkpoint; by hand:
+#   pdiff fit --config conf/quickstart/ldm.yaml --model.init_args.vae_checkpoint runs/quickstart/vae/checkpoints/last.ckpt
+seed_everything: 0
+model:
+  class_path: lightning_pdiff.models.ldm.LatentDiffusionModule
+  init_args:
+    vae_checkpoint: runs/quickstart/vae/checkpoints/last.ckpt
+    conditioning: measures
+    model_channels: 64
+    channel_mult: [1, 2, 4]
+    num_res_blocks: 1
+    num_heads: 4
+    d_cond: 256
+    num_train_steps: 600
+    beta_schedule: cosine
+    prediction_type: epsilon
+    cond_dropout: 0.1
+    lr: 1.0e-03
+    num_sampling_steps: 100
+    eta: 0.0
+    guidance_scale: 1.0
+data:
+  class_path: lightning_pdiff.data.LatentDataModule
+  init_args:
+    archive_path: data/walker2d_me_25x25.safetensors
+    batch_size: 32
+    val_fraction: 0.1
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 300
+  log_every_n_steps: 10
+  default_root_dir: runs/quickstart/ldm
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs/quickstart
+      name: ldm
+  callbacks:
+    - class_path: callbacks.RolloutEvaluation
+      init_args:
+        every_n_epochs: 50
+        n_regions: 25
+        num_episodes: 4
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: runs/quickstart/ldm/checkpoints
+        monitor: rollout/mean_error_in_measure
+        mode: min
+        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
+        save_last: true
+        auto_insert_metric_name: false
+        filename: "epoch{epoch:03d}-mem{rollout/mean_error_in_measure:.3f}"

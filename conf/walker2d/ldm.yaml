@@ -1,0 +1,55 @@
+# Latent diffusion model for walker2d, conditioned on measures, with the paper's
+# setup: UNet base 64 channels, multipliers [1, 2, 4], one ResBlock per level, a spatial transformer (4 heads,
+# d_cond 256); 600 training steps, cosine schedule, epsilon prediction; DDIM 100 steps, eta 0; AdamW 1e-3,
+# batch 32. Condition dropout 0.1 trains the null condition that classifier-free guidance needs.
+#   pdiff fit --config conf/walker2d/ldm.yaml [--config conf/trainer/gpu.yaml]
+# Needs the trained VAE (conf/walker2d/vae.yaml writes runs/walker2d/vae/checkpoints/last.ckpt).
+# Data: the shipped walker2d MAP-Elites archive (see README).
+seed_everything: 0
+model:
+  class_path: lightning_pdiff.models.ldm.LatentDiffusionModule
+  init_args:                 # measure_dim comes from the archive
+    vae_checkpoint: runs/walker2d/vae/checkpoints/last.ckpt
+    conditioning: measures
+    model_channels: 64
+    channel_mult: [1, 2, 4]
+    num_res_blocks: 1
+    num_heads: 4
+    d_cond: 256
+    num_train_steps: 600
+    beta_schedule: cosine
+    prediction_type: epsilon
+    cond_dropout: 0.1
+    lr: 1.0e-03
+    num_sampling_steps: 100
+    eta: 0.0
+    guidance_scale: 1.0
+data:
+  class_path: lightning_pdiff.data.LatentDataModule
+  init_args:
+    archive_path: data/walker2d_me_25x25.safetensors
+    batch_size: 32
+    val_fraction: 0.1
+trainer:
+  max_epochs: 500
+  default_root_dir: runs/walker2d/ldm
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs/walker2d
+      name: ldm
+  callbacks:
+    - class_path: callbacks.RolloutEvaluation
+      init_args:
+        every_n_epochs: 10   # the paper: every 10 epochs
+        n_regions: 50        # CVT subset of 50 elites
+        num_episodes: 50     # 50 episodes per policy; episode length from the archive
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: runs/walker2d/ldm/checkpoints
+        monitor: rollout/mean_error_in_measure
+        mode: min
+        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
+        save_last: true
+        auto_insert_metric_name: false
+        filename: "epoch{epoch:04d}-mem{rollout/mean_error_in_measure:.3f}"

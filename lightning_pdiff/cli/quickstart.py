@@ -1,0 +1,68 @@
+"""``pdiff quickstart``: train the VAE, then the LDM on it, on the shipped walker2d archive (CPU-sized).
+
+It runs the two Lightning fits that ``conf/quickstart/vae.yaml`` and ``conf/quickstart/ldm.yaml`` describe (the
+second gets the first's last checkpoint), then prints the final rollout metrics of both and where the
+TensorBoard logs and checkpoints are. The same fits by hand::
+
+    pdiff fit --config conf/quickstart/vae.yaml
+    pdiff fit --config conf/quickstart/ldm.yaml --model.init_args.vae_checkpoint runs/quickstart/vae/checkpoints/last.ckpt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+METRICS = ("reward_ratio", "measure_js_divergence", "mean_error_in_measure")
+
+
+def _fit(config: str, extra: list[str]) -> Any:
+    from lightning_pdiff.cli.lightning import build_cli
+
+    return build_cli(["fit", "--config", config, *extra])
+
+
+def _rollout_metrics(cli: Any) -> dict[str, float]:
+    from callbacks import RolloutEvaluation
+
+    for cb in cli.trainer.callbacks:
+        if isinstance(cb, RolloutEvaluation):
+            return dict(cb.last_metrics)
+    return {}
+
+
+def cmd_quickstart(args: argparse.Namespace) -> int:
+    extra = [f"--data.init_args.archive_path={args.archive}"] if args.archive else []
+    vae = _fit(args.vae_config, extra)
+    vae_ckpt = vae.trainer.checkpoint_callback.last_model_path
+    ldm = _fit(args.ldm_config, [*extra, f"--model.init_args.vae_checkpoint={vae_ckpt}"])
+    ldm_ckpt = ldm.trainer.checkpoint_callback.last_model_path
+    summary = {
+        "vae": {"checkpoint": vae_ckpt, "log_dir": vae.trainer.logger.log_dir, **_rollout_metrics(vae)},
+        "ldm": {"checkpoint": ldm_ckpt, "log_dir": ldm.trainer.logger.log_dir, **_rollout_metrics(ldm)},
+    }
+    root = Path(ldm.trainer.logger.save_dir)
+    (root / "summary.json").write_text(json.dumps(summary, indent=2))
+    lines = ["", "quickstart finished (rollouts of the CVT subset, originals and generated policies side by side):"]
+    for name in ("vae", "ldm"):
+        s = summary[name]
+        values = "  ".join(f"{m} {s[m]:.4f}" for m in METRICS if m in s)
+        lines.append(f"  {name.upper():4s} {values}")
+    lines += [
+        f"  checkpoints: {vae_ckpt}",
+        f"               {ldm_ckpt}",
+        f"  TensorBoard: tensorboard --logdir {root}",
+        f"  summary:     {root / 'summary.json'}",
+    ]
+    print("\n".join(lines))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("quickstart", help="train the VAE then the LDM on the shipped walker2d archive (2-core CPU)")
+    p.add_argument("--vae-config", default="conf/quickstart/vae.yaml")
+    p.add_argument("--ldm-config", default="conf/quickstart/ldm.yaml")
+    p.add_argument("--archive", help="train on another archive instead of the configs' one")
+    p.set_defaults(func=cmd_quickstart)
