@@ -30,3 +30,20 @@ def test_archive_labels_use_speed_terciles_and_fall_threshold():
     assert sum(s.startswith("slowly") for s in moving) == sum(s.startswith("quickly") for s in moving)
     assert t.slow_speed < t.quick_speed
     assert label_behaviours("walker2d", measures, speeds, lengths, 250)[0] == labels  # deterministic
+
+
+def test_label_command_rolls_out_and_writes_research_json(tmp_path):
+    import json
+
+    from lightning_pdiff.archive import PolicySpec, save_archive
+    from lightning_pdiff.cli.main import main
+    from lightning_pdiff.testing.fixtures import make_archive
+
+    archive = make_archive(6, PolicySpec(17, 6, (16, 16)), grid_dims=(5, 5), episode_length=50)
+    path = save_archive(archive, tmp_path / "a.safetensors")
+    out = tmp_path / "labels.json"
+    assert main(["archive", "label", str(path), "--out", str(out), "--episodes", "2"]) == 0
+    labels = json.loads(out.read_text())
+    assert sorted(labels, key=int) == [str(i) for i in range(6)]
+    assert all(isinstance(v, str) and v for v in labels.values())
+    assert main(["archive", "label", str(path), "--out", str(out)]) == 2  # never overwrites unasked

@@ -101,6 +101,28 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_label(args: argparse.Namespace) -> int:
+    import dataclasses
+    from collections import Counter
+
+    from lightning_pdiff.data import save_labels_json
+    from lightning_pdiff.qd.labels import label_archive
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise FileExistsError(f"{out}: already exists (pass --overwrite to replace it)")
+    archive = read(args, args.archive)
+    labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed)
+    save_labels_json(labels, out)
+    meta = out.with_suffix(".thresholds.json")
+    meta.write_text(json.dumps(dataclasses.asdict(thresholds), indent=1))
+    counts = Counter(labels).most_common(8)
+    print(f"wrote {out}: {len(labels)} labels, {len(set(labels))} distinct; most common:")
+    for text, n in counts:
+        print(f"  {n:5d}  {text}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("archive", help="inspect, convert and generate archives")
     asub = p.add_subparsers(dest="archive_command", required=True)
@@ -137,3 +159,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--float16", action="store_true",
                      help="store parameters as float16 (candidates are rounded before evaluation)")
     gen.set_defaults(func=cmd_generate)
+
+    lab = asub.add_parser("label", help="label every elite with a text description of its behaviour (rollouts)")
+    lab.add_argument("archive")
+    lab.add_argument("--out", required=True, help="labels JSON ({elite index: label})")
+    lab.add_argument("--episodes", type=int, default=4)
+    lab.add_argument("--seed", type=int, default=0)
+    lab.add_argument("--overwrite", action="store_true")
+    add_read_options(lab)
+    lab.set_defaults(func=cmd_label)

@@ -184,6 +184,11 @@ class LocomotionEnv:
     def measure_dim(self) -> int:
         return self.spec.measure_dim
 
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per env step."""
+        return float(self.brax_env.dt)
+
     def reset(self, key: jax.Array) -> Any:
         """A fresh Brax ``State`` from a PRNG key."""
         return self.brax_env.reset(key)

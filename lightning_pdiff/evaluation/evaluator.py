@@ -123,6 +123,8 @@ class EvalResult:
         obs_sum: ``(B, obs_dim)`` float64 sum of those raw observations.
         obs_sumsq: ``(B, obs_dim)`` float64 sum of their squares.
         nonfinite: ``(B,)`` True where an action, reward or observation was NaN/Inf before the episode ended.
+        forward_distance: ``(B, E)`` x displacement of the torso (link 0) from reset to the first ``done``, m.
+        dt: Simulated seconds per step (forward speed = distance / (length * dt)).
     """
 
     objectives: np.ndarray
@@ -134,6 +136,16 @@ class EvalResult:
     obs_sum: np.ndarray
     obs_sumsq: np.ndarray
     nonfinite: np.ndarray
+    forward_distance: np.ndarray
+    dt: float
+
+    @property
+    def forward_speed(self) -> np.ndarray:
+        """``(B,)`` mean forward speed over episodes, m/s (NaN for non-finite policies)."""
+        speed = self.forward_distance / (np.maximum(self.episode_lengths, 1) * self.dt)
+        out = speed.mean(axis=1)
+        out[self.nonfinite] = np.nan
+        return out
 
     def __len__(self) -> int:
         return len(self.objectives)
@@ -212,6 +224,8 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
                 obs_sum=jnp.zeros((obs_dim,)),
                 obs_sumsq=jnp.zeros((obs_dim,)),
                 bad=jnp.array(False),
+                x_start=state.pipeline_state.x.pos[0, 0],
+                x_end=state.pipeline_state.x.pos[0, 0],
             )
 
             def step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
@@ -230,11 +244,14 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
                     obs_sum=c["obs_sum"] + jnp.where(alive, obs, 0.0),
                     obs_sumsq=c["obs_sumsq"] + jnp.where(alive, obs * obs, 0.0),
                     bad=c["bad"] | (alive & ~finite),
+                    x_start=c["x_start"],
+                    x_end=jnp.where(alive, nxt.pipeline_state.x.pos[0, 0], c["x_end"]),
                 ), None
 
             final, _ = jax.lax.scan(step, init, jnp.arange(episode_length, dtype=jnp.uint32))
             final.pop("state")
             final.pop("alive")
+            final["forward_distance"] = final.pop("x_end") - final.pop("x_start")
             return final
 
         return jax.vmap(one_episode)(episode_reset_keys, episode_noise_keys)
@@ -451,4 +468,6 @@ class Evaluator:
             obs_sum=obs_sum,
             obs_sumsq=obs_sumsq,
             nonfinite=nonfinite,
+            forward_distance=np.where(bad_ep, np.nan, h["forward_distance"]).astype(np.float64),
+            dt=self.env.dt,
         )

@@ -110,3 +110,31 @@ def label_behaviours(
         t = dataclasses.replace(t, slow_speed=lo, quick_speed=hi)
     labels = [describe(env, m, float(s), bool(f), t) for m, s, f in zip(measures, speeds, fell)]
     return labels, t
+
+
+def label_archive(archive, episodes: int = 4, batch_size: int = 64, seed: int = 0,
+                  thresholds: LabelThresholds | None = None) -> tuple[list[str], LabelThresholds]:
+    """Roll out every elite (its own normaliser, the archive's env/backend/episode length) and label it.
+
+    Args:
+        archive: An :class:`~lightning_pdiff.archive.Archive` that can be replayed on current Brax.
+        episodes: Episodes per elite.
+        batch_size: Policies per compiled evaluator call.
+        seed: Reset-key seed (used for every elite).
+        thresholds: Template cut-offs (speed terciles computed from the archive by default).
+    """
+    from lightning_pdiff.archive import ArchiveError
+    from lightning_pdiff.envs import check_archive_fits, get_env_spec
+    from lightning_pdiff.evaluation.evaluator import Evaluator
+
+    if archive.env is None:
+        raise ArchiveError(f"{archive.source}: records no env, so its elites cannot be rolled out for labels")
+    check_archive_fits(archive, get_env_spec(archive.env.name))
+    env = archive.env
+    ev = Evaluator(env.name, archive.spec, num_policies=min(batch_size, len(archive)), num_episodes=episodes,
+                   episode_length=env.episode_length, backend=env.backend)
+    res = ev.evaluate(np.asarray(archive.params), archive.obs_mean, archive.obs_var, seed=seed)
+    measures = np.nan_to_num(res.measures, nan=0.0)
+    speeds = np.nan_to_num(res.forward_speed, nan=0.0)
+    lengths = np.where(res.nonfinite, 0.0, res.episode_lengths.mean(1))
+    return label_behaviours(env.name, measures, speeds, lengths, env.episode_length, thresholds)
