@@ -1,0 +1,45 @@
+"""`pdiff quickstart` runs the quickstart configs end to end (epochs cut down; everything else as shipped)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lightning_pdiff.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.slow
+
+
+def shrunk(name: str, tmp: Path) -> Path:
+    """The shipped quickstart config with 1 epoch of 2 batches, rollouts at that epoch, outputs under ``tmp``."""
+    cfg = yaml.safe_load((ROOT / "conf" / "quickstart" / f"{name}.yaml").read_text())
+    t = cfg["trainer"]
+    t.update(max_epochs=1, limit_train_batches=2, limit_val_batches=1, default_root_dir=str(tmp / name))
+    t["logger"]["init_args"]["save_dir"] = str(tmp)
+    for cb in t["callbacks"]:
+        args = cb["init_args"]
+        if cb["class_path"].endswith("RolloutEvaluation"):
+            args.update(every_n_epochs=1, n_regions=8)
+        else:
+            args.update(dirpath=str(tmp / name / "checkpoints"), every_n_epochs=1)
+    cfg["data"]["init_args"]["archive_path"] = str(ROOT / "data" / "walker2d_me_25x25.safetensors")
+    out = tmp / f"{name}.yaml"
+    out.write_text(yaml.safe_dump(cfg))
+    return out
+
+
+def test_quickstart_trains_both_models_and_reports(tmp_path, capsys):
+    code = main(["quickstart", "--vae-config", str(shrunk("vae", tmp_path)), "--ldm-config", str(shrunk("ldm", tmp_path))])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "reward_ratio" in out and "mean_error_in_measure" in out and "tensorboard --logdir" in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for model in ("vae", "ldm"):
+        s = summary[model]
+        assert Path(s["checkpoint"]).exists()
+        assert 0.0 < s["reward_ratio"] < 2.0 and 0.0 <= s["measure_js_divergence"] <= 0.6932
