@@ -38,3 +38,11 @@ def archive_files(tmp_path_factory, small_archive) -> dict[str, Path]:
         pickle.dump(ga, f)
     ga.data(return_type="pandas").to_csv(files["csv"], index=False)
     return files
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Tiny test models run several times faster on one intra-op thread on a 2-core machine."""
+    import torch
+
+    torch.set_num_threads(1)

@@ -1,4 +1,4 @@
-# Quickstart VAE: the walker2d VAE sized for a 2-core CPU (about 5 minutes). Differences from
+# Quickstart VAE: the walker2d VAE sized for a 2-core CPU (a few minutes). Differences from
 # conf/walker2d/vae.yaml: a higher learning rate and few epochs; rollouts of a 25-region CVT subset with 4
 # episodes every 10 epochs.  pdiff quickstart   (or: pdiff fit --config conf/quickstart/vae.yaml)
 seed_everything: 0
@@ -19,7 +19,7 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 40
+  max_epochs: 80
   gradient_clip_val: 1.0
   log_every_n_steps: 5
   default_root_dir: runs/quickstart/vae

@@ -8,10 +8,12 @@ says; a model that has no such argument simply does not receive it. Configs use 
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
+from typing import Any
 
 import lightning as L
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, _get_module_type, _InstantiatorFn
 
 #: ``model.init_args.<name>`` receives ``compute(datamodule)`` at instantiation.
 DATA_LINKS = {
@@ -24,12 +26,39 @@ DATA_LINKS = {
 }
 
 
+class _AcceptedLinksInstantiator(_InstantiatorFn):
+    """Lightning's instantiator, but a link the model class has no argument for is not recorded in its
+    hyperparameters (Lightning records every applied link, and ``--ckpt_path FILE`` would then feed e.g.
+    ``measure_dim`` back to a VAEModule that does not take it)."""
+
+    def __call__(self, class_type: type, *args: Any, applied_instantiation_links: dict, **kwargs: Any) -> Any:
+        params = inspect.signature(class_type.__init__).parameters
+        prefix = f"{self.key}.init_args."
+        kept = {
+            k: v for k, v in applied_instantiation_links.items() if not k.startswith(prefix) or k[len(prefix):] in params
+        }
+        return super().__call__(class_type, *args, applied_instantiation_links=kept, **kwargs)
+
+
 class PdiffCLI(LightningCLI):
     """LightningCLI with the data -> model links of this project."""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         for name, compute in DATA_LINKS.items():
             parser.link_arguments("data", f"model.init_args.{name}", compute_fn=compute, apply_on="instantiate")
+
+    def _add_instantiators(self) -> None:
+        # Same as LightningCLI's, with the model's instantiator filtering links (see above).
+        self.parser.add_instantiator(
+            _AcceptedLinksInstantiator(cli=self, key="model"),
+            _get_module_type(self._model_class),
+            subclasses=self.subclass_mode_model,
+        )
+        self.parser.add_instantiator(
+            _InstantiatorFn(cli=self, key="data"),
+            _get_module_type(self._datamodule_class),
+            subclasses=self.subclass_mode_data,
+        )
 
 
 def build_cli(args: Sequence[str] | None = None, run: bool = True) -> LightningCLI:

@@ -38,16 +38,17 @@ def run_tool(argv: Sequence[str]) -> int:
         return 2
 
 
-def run_lightning(argv: Sequence[str]) -> None:
+def run_lightning(argv: Sequence[str] | None) -> None:
+    """``None``: LightningCLI reads ``sys.argv`` itself (passing it too makes Lightning warn)."""
     from lightning_pdiff.cli.lightning import build_cli
 
-    build_cli(list(argv))
+    build_cli(None if argv is None else list(argv))
 
 
 def main(args: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if args is None else args)
     if argv and argv[0] in LIGHTNING_COMMANDS:
-        run_lightning(argv)
+        run_lightning(None if args is None else argv)
         return 0
     code = run_tool(argv)
     if args is None:

@@ -34,6 +34,11 @@ def _rollout_metrics(cli: Any) -> dict[str, float]:
 
 
 def cmd_quickstart(args: argparse.Namespace) -> int:
+    import torch
+
+    # Measured on a 2-core machine: 10 LDM epochs took 14 s with one intra-op thread and 114 s with two; these
+    # models are too small for torch's thread pool to pay for its synchronisation.
+    torch.set_num_threads(args.threads)
     extra = [f"--data.init_args.archive_path={args.archive}"] if args.archive else []
     vae = _fit(args.vae_config, extra)
     vae_ckpt = vae.trainer.checkpoint_callback.last_model_path
@@ -65,4 +70,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vae-config", default="conf/quickstart/vae.yaml")
     p.add_argument("--ldm-config", default="conf/quickstart/ldm.yaml")
     p.add_argument("--archive", help="train on another archive instead of the configs' one")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest for these sizes)")
     p.set_defaults(func=cmd_quickstart)
