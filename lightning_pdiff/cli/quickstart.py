@@ -36,8 +36,9 @@ def _rollout_metrics(cli: Any) -> dict[str, float]:
 def cmd_quickstart(args: argparse.Namespace) -> int:
     import torch
 
-    # Measured on a 2-core machine: 10 LDM epochs took 14 s with one intra-op thread and 114 s with two; these
-    # models are too small for torch's thread pool to pay for its synchronisation.
+    # Measured on a 2-core machine: 10 LDM epochs took 11 s with two intra-op threads and 13 s with one when the
+    # machine was idle, but 114 s with two and 14 s with one while other processes ran (JAX's rollouts among
+    # them): one thread is the safe default for models this small.
     torch.set_num_threads(args.threads)
     extra = [f"--data.init_args.archive_path={args.archive}"] if args.archive else []
     vae = _fit(args.vae_config, extra)
