@@ -16,3 +16,11 @@ def test_callbacks_import_outside_the_checkout(tmp_path):
     code = "import callbacks, lightning_pdiff, os; print(os.path.dirname(callbacks.__file__))"
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert "callbacks" in out.stdout
+
+
+def test_jax_does_not_preallocate_the_gpu_whatever_is_imported_first(tmp_path):
+    code = ("import lightning_pdiff.envs, os, jax; "
+            "print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True,
+                         env={k: v for k, v in __import__("os").environ.items() if k != "XLA_PYTHON_CLIENT_PREALLOCATE"})
+    assert out.stdout.strip().splitlines()[-1] == "false"
