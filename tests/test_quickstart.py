@@ -43,3 +43,12 @@ def test_quickstart_trains_both_models_and_reports(tmp_path, capsys):
         s = summary[model]
         assert Path(s["checkpoint"]).exists()
         assert 0.0 < s["reward_ratio"] < 2.0 and 0.0 <= s["measure_js_divergence"] <= 0.6932
+
+    # The CLI-trained LDM checkpoint loads on its own and generates (a nested VAE load once corrupted its hparams).
+    import torch
+
+    from lightning_pdiff.models.ldm import LatentDiffusionModule
+
+    ldm = LatentDiffusionModule.load_from_checkpoint(summary["ldm"]["checkpoint"], map_location="cpu")
+    out = ldm.generate(measures=torch.tensor([[0.2, 0.8], [0.5, 0.5]]), num_steps=5, seed=0)
+    assert out.params.shape == (2, 19_596) and torch.isfinite(out.params).all()

@@ -8,6 +8,8 @@ normaliser, latent scale, UNet, conditioner, schedule arguments) is saved in thi
 
 from __future__ import annotations
 
+import inspect
+
 import contextlib
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Literal
@@ -123,12 +125,20 @@ class LatentDiffusionModule(L.LightningModule):
         if conditioning not in ("measures", "text"):
             raise ValueError(f"conditioning must be 'measures' or 'text', got {conditioning!r}")
         if vae_hparams is None:
-            vae_module = VAEModule.load_from_checkpoint(vae_checkpoint, map_location="cpu")
-            # Private keys (e.g. LightningCLI's instantiator) are not constructor arguments.
-            vae_hparams = {k: v for k, v in vae_module.hparams.items() if not k.startswith("_")}
+            # Read the VAE's own hyperparameters from its file: when LightningCLI builds this module, a nested
+            # `VAEModule.load_from_checkpoint` would record *this* module's config as the VAE's `hparams`.
+            try:
+                ckpt = torch.load(vae_checkpoint, map_location="cpu", weights_only=True)
+            except FileNotFoundError:
+                raise FileNotFoundError(
+                    f"{vae_checkpoint}: no such VAE checkpoint (train one first: pdiff fit --config conf/<env>/vae.yaml)"
+                ) from None
+            vae_hparams = _vae_arguments(ckpt.get("hyper_parameters", {}))
             self.hparams["vae_hparams"] = vae_hparams
-        else:
             vae_module = VAEModule(**vae_hparams)
+            vae_module.load_state_dict(ckpt["state_dict"])
+        else:
+            vae_module = VAEModule(**_vae_arguments(vae_hparams))
         self.vae: PolicyVAE = vae_module.vae
         self.vae.requires_grad_(False)
         self.vae.eval()
@@ -412,3 +422,10 @@ class LatentDiffusionModule(L.LightningModule):
         else:
             out = self.generate(texts=conditions, seed=seed)
         return out.params, out.obs_mean, out.obs_var
+
+
+def _vae_arguments(hparams: dict[str, Any]) -> dict[str, Any]:
+    """The entries of ``hparams`` that are VAEModule constructor arguments (drops e.g. LightningCLI's private
+    ``_instantiator`` and anything recorded by mistake)."""
+    accepted = inspect.signature(VAEModule.__init__).parameters
+    return {k: v for k, v in hparams.items() if k in accepted and k != "self"}
