@@ -34,6 +34,13 @@ def read(args: argparse.Namespace, path: str):
     )
 
 
+def refuse_existing(path: Path, overwrite: bool) -> None:
+    """Refuse before any work starts: a long run must not end in a refusal, and an existing file is never
+    touched unless ``--overwrite`` says so."""
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: already exists (pass --overwrite to replace it)")
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     archive = read(args, args.path)
     summary = archive.summary()
@@ -63,9 +70,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_convert(args: argparse.Namespace) -> int:
     dst = Path(args.dst)
-    if dst.exists() and not args.overwrite:
-        # Check before reading: a long read must not end in a refusal, and the existing file is never touched.
-        raise FileExistsError(f"{dst}: already exists (pass --overwrite to replace it)")
+    refuse_existing(dst, args.overwrite)
     archive = read(args, args.src)
     save_archive(archive, dst, overwrite=args.overwrite, param_dtype="float16" if args.float16 else "float32")
     print(f"wrote {dst}: {len(archive)} elites, {archive.spec.num_params} parameters each", file=sys.stderr)
@@ -109,8 +114,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     from lightning_pdiff.qd.labels import label_archive
 
     out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise FileExistsError(f"{out}: already exists (pass --overwrite to replace it)")
+    refuse_existing(out, args.overwrite)
     archive = read(args, args.archive)
     labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed)
     save_labels_json(labels, out)

@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import os
 
-# Let torch share a GPU with JAX: without this JAX grabs 75% of GPU memory when its backend starts. Only read
-# when a JAX backend is first initialised, so setting it at import time of this module is early enough.
-os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# XLA_PYTHON_CLIENT_PREALLOCATE=false (torch and JAX sharing a GPU) is set once, in lightning_pdiff/__init__.py,
+# which runs before this module and before any other that imports JAX.
 
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
