@@ -16,7 +16,7 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 
 def build_tool_parser() -> argparse.ArgumentParser:
-    from lightning_pdiff.cli import archive, quickstart
+    from lightning_pdiff.cli import archive, evaluate, quickstart, sample
 
     parser = argparse.ArgumentParser(
         prog="pdiff",
@@ -24,6 +24,8 @@ def build_tool_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     archive.register(sub)
+    evaluate.register(sub)
+    sample.register(sub)
     quickstart.register(sub)
     return parser
 
