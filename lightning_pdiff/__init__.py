@@ -8,3 +8,12 @@ import os as _os
 _os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """``lightning_pdiff.load_policy``, imported on first use so ``import lightning_pdiff`` stays light."""
+    if name == "load_policy":
+        from lightning_pdiff.deploy import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'lightning_pdiff' has no attribute {name!r}")
