@@ -30,6 +30,7 @@ import torch
 
 from lightning_pdiff.archive import Archive, ArchiveError, cvt_subset
 from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP
+from lightning_pdiff.data.datamodules import elite_batch
 
 log = logging.getLogger(__name__)
 
@@ -47,22 +48,6 @@ class RolloutPolicySource(Protocol):
     def rollout_policies(
         self, elites: dict[str, Any], seed: int
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
-
-
-def elite_batch(archive: Archive, indices: np.ndarray, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """The elites at ``indices`` as one batch in the DataModules' format."""
-    sub = archive.select(indices)
-    batch: dict[str, Any] = {
-        "params": torch.from_numpy(sub.params).to(device),
-        "obs_mean": torch.from_numpy(np.asarray(sub.obs_mean, np.float32)).to(device),
-        "obs_var": torch.from_numpy(np.asarray(sub.obs_var, np.float32)).to(device),
-        "measures": torch.from_numpy(np.asarray(sub.measures, np.float32)).to(device),
-        "objective": torch.from_numpy(np.asarray(sub.objectives, np.float32)).to(device),
-        "index": torch.from_numpy(np.asarray(indices, np.int64)).to(device),
-    }
-    if sub.labels is not None:
-        batch["label"] = list(sub.labels)
-    return batch
 
 
 class RolloutEvaluation(L.Callback):

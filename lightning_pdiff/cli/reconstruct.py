@@ -1,10 +1,241 @@
-"""``pdiff evaluate reconstruct`` and ``pdiff evaluate baseline``: placeholder, being written."""
+"""``pdiff evaluate reconstruct`` and ``pdiff evaluate baseline``: archive reconstruction reports.
+
+Both write ``DIR/report.json`` (metrics averaged over ``--seeds``, with ``_std`` and ``per_seed``), ``DIR/cdf.png``,
+``DIR/heatmaps.png`` and the same to TensorBoard under ``DIR/tensorboard``::
+
+    pdiff evaluate reconstruct --checkpoint runs/walker2d/ldm/checkpoints/last.ckpt --out reports/ldm
+    pdiff evaluate baseline --archive data/walker2d_me_25x25.safetensors --method pca --components 64 --out reports/pca64
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lightning_pdiff.cli.archive import add_read_options, read, refuse_existing
+
+REPORT = "report.json"
+
+
+def _add_rollout_options(p: argparse.ArgumentParser) -> None:
+    """Evaluation options; ``--episode-length`` and ``--backend`` (from :func:`add_read_options`) also override
+    the archive's for the rollouts."""
+    p.add_argument("--out", required=True, type=Path, help="output folder (report.json, cdf.png, heatmaps.png)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per policy (default 50, as the paper)")
+    p.add_argument("--chunk-size", type=int, help="policies per compiled rollout call (default: from memory)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0],
+                   help="repeat with each seed (reset keys and sampling); report mean and std")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")
+    p.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard events")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sub.add_parser("reconstruct", help="rebuild the archive from generated policies (not written yet)")
-    sub.add_parser("baseline", help="the same report for a PCA baseline (not written yet)")
+    p = sub.add_parser(
+        "reconstruct",
+        help="condition on every filled cell, roll out, rebuild the archive and compare with the originals",
+        description="Archive reconstruction (the paper's Table 2) with a noise floor: the originals re-evaluated "
+        "with a second set of reset keys.",
+    )
+    p.add_argument("--checkpoint", required=True, type=Path, help="a VAE or LDM checkpoint from pdiff fit")
+    p.add_argument("--archive", help="archive to reconstruct (default: the one the model was trained on)")
+    p.add_argument("--labels", type=Path, help="labels JSON {elite index: label} for a text model")
+    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance (default: the model's)")
+    p.add_argument("--num-steps", type=int, help="DDIM steps (default: the model's)")
+    _add_rollout_options(p)
+    add_read_options(p)
+    p.set_defaults(func=cmd_reconstruct)
+
+    b = sub.add_parser(
+        "baseline",
+        help="the reconstruction report for a non-generative baseline (PCA of the archive)",
+        description="Reconstruct every elite from a PCA code with as many numbers as the VAE latent (default "
+        "64) and evaluate exactly as `reconstruct` does.",
+    )
+    b.add_argument("--archive", required=True, help="the archive")
+    b.add_argument("--method", choices=["pca"], default="pca", help="baseline (pca)")
+    b.add_argument("--components", type=int, default=64, help="PCA components (default 64 = a 4x4x4 latent)")
+    b.add_argument("--keep-normalizer", action="store_true",
+                   help="give each reconstruction its elite's own obs normaliser instead of encoding it too")
+    _add_rollout_options(b)
+    add_read_options(b)
+    b.set_defaults(func=cmd_baseline)
+
+
+# ---------------------------------------------------------------------------------------------- sources
+class GeneratorSource:
+    """Adapts a diffusion model to the reconstruction's ``rollout_policies`` with chosen sampling settings."""
+
+    def __init__(self, model: Any, guidance_scale: float | None, num_steps: int | None) -> None:
+        self.model, self.guidance_scale, self.num_steps = model, guidance_scale, num_steps
+
+    def rollout_policies(self, elites: Mapping[str, Any], seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        key = self.model.conditioner.batch_key
+        cond = {"measures": elites[key]} if key == "measures" else {"texts": list(elites[key])}
+        out = self.model.generate(**cond, guidance_scale=self.guidance_scale, num_steps=self.num_steps, seed=seed)
+        return out.params, out.obs_mean, out.obs_var
+
+
+def model_compression(loaded: Any, archive: Any) -> dict[str, Any]:
+    """Compression ratio (archive parameters / parameters needed to produce policies), as the paper counts it:
+    decoder for a VAE, decoder plus diffusion network and conditioner for an LDM."""
+    from lightning_pdiff.models.compression import compression_ratio, count_parameters
+
+    model = loaded.model
+    decoder = count_parameters(model.vae.decoder)
+    if loaded.kind == "vae":
+        c = compression_ratio(decoder, len(archive), archive.spec)
+        return {"compression_ratio": c.ratio, "model_parameters": c.model_params, "archive_parameters": c.archive_params}
+    diffusion = count_parameters(model.diffusion)
+    c = compression_ratio(decoder, len(archive), archive.spec, diffusion_params=diffusion)
+    out = {"compression_ratio": c.ratio, "model_parameters": c.model_params, "archive_parameters": c.archive_params}
+    if loaded.conditioning == "text":
+        text = count_parameters(model.conditioner.encoder)
+        out["compression_ratio_without_text_encoder"] = compression_ratio(
+            decoder, len(archive), archive.spec, diffusion_params=diffusion - text
+        ).ratio
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- output
+def _write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, default=_json_default)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def write_outputs(out: Path, report: dict[str, Any], results: list[Any], name: str, tensorboard: bool) -> None:
+    """``report.json``, ``cdf.png``, ``heatmaps.png`` and (optionally) TensorBoard events under ``out``."""
+    from lightning_pdiff.evaluation.fidelity import report_figures
+    from lightning_pdiff.evaluation.plots import save_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    figures = report_figures(results[0], name)
+    for fig_name, fig in figures.items():
+        save_figure(fig, out / f"{fig_name}.png")
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        with SummaryWriter(str(out / "tensorboard")) as writer:
+            for key, value in report.items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    writer.add_scalar(f"reconstruct/{key}", value, 0)
+            for fig_name, fig in figures.items():
+                writer.add_figure(f"reconstruct/{fig_name}", fig, 0)
+    _write_json_atomic(out / REPORT, report)
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from lightning_pdiff.evaluation.fidelity import RolloutSettings
+
+    if args.episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size)
+
+
+def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
+    keys = ("qd_ratio", "coverage_ratio", "reward_ratio", "mean_error_in_measure", "measure_js_divergence",
+            "noise_floor_qd_ratio", "noise_floor_coverage_ratio", "compression_ratio")
+    width = max(map(len, keys))
+    for k in keys:
+        if k in report:
+            std = report.get(f"{k}_std")
+            extra = f"  (std {std:.4f})" if std and len(report.get("seeds", [])) > 1 else ""
+            print(f"{k:<{width}}  {report[k]:.4f}{extra}")
+    print(f"wrote {out / REPORT}, {out / 'cdf.png'}, {out / 'heatmaps.png'}")
+
+
+# ---------------------------------------------------------------------------------------------- commands
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from lightning_pdiff.data.datamodules import load_labels_json
+    from lightning_pdiff.evaluation.fidelity import reconstruction_report
+    from lightning_pdiff.models.loading import load_model
+
+    refuse_existing(args.out / REPORT, args.overwrite)
+    settings = _settings(args)
+    loaded = load_model(args.checkpoint)
+    archive_path = args.archive or loaded.archive_path
+    if archive_path is None:
+        raise ValueError(f"{args.checkpoint}: records no training archive; pass --archive")
+    archive = read(args, archive_path)
+    model = loaded.model
+    if model.policy_spec != archive.spec:
+        raise ValueError(
+            f"{archive_path}: its policies ({archive.spec.describe()}) differ from the model's "
+            f"({model.policy_spec.describe()}) in {args.checkpoint}"
+        )
+    if args.labels is not None:
+        archive.labels = load_labels_json(args.labels, len(archive))
+    if loaded.kind == "ldm":
+        if loaded.conditioning == "text" and archive.labels is None:
+            raise ValueError(f"{archive_path}: has no labels for the text model {args.checkpoint}; pass --labels")
+        if loaded.conditioning == "measures" and archive.measure_dim != model.hparams.measure_dim:
+            raise ValueError(
+                f"{archive_path}: has {archive.measure_dim} measures, the model {args.checkpoint} "
+                f"{model.hparams.measure_dim}"
+            )
+        source: Any = GeneratorSource(model, args.guidance_scale, args.num_steps)
+        name = f"LDM ({loaded.conditioning})"
+    else:
+        source, name = model, "VAE reconstruction"
+    extra = {
+        "model": loaded.kind,
+        "conditioning": loaded.conditioning,
+        "checkpoint": str(args.checkpoint),
+        "archive": str(archive_path),
+        "guidance_scale": args.guidance_scale if loaded.kind == "ldm" else None,
+        "num_steps": args.num_steps if loaded.kind == "ldm" else None,
+        **model_compression(loaded, archive),
+    }
+    report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet)
+    write_outputs(args.out, report, results, name, not args.no_tensorboard)
+    _print_summary(args.out, report)
+    return 0
+
+
+def cmd_baseline(args: argparse.Namespace) -> int:
+    from lightning_pdiff.evaluation.baselines import PCABaseline
+    from lightning_pdiff.evaluation.fidelity import reconstruction_report
+
+    refuse_existing(args.out / REPORT, args.overwrite)
+    settings = _settings(args)
+    archive = read(args, args.archive)
+    pca = PCABaseline(archive, args.components, include_normalizer=not args.keep_normalizer)
+    stored = pca.stored_numbers(len(archive))
+    extra = {
+        "model": f"pca{args.components}",
+        "archive": str(args.archive),
+        "components": args.components,
+        "explained_variance_ratio": pca.explained_variance_ratio,
+        "normalizer_encoded": not args.keep_normalizer,
+        # Unlike a generative model, PCA needs every elite's code as well as its basis.
+        "compression_ratio": len(archive) * archive.spec.num_params / stored,
+        "model_parameters": stored,
+        "archive_parameters": len(archive) * archive.spec.num_params,
+    }
+    report, results = reconstruction_report(pca, archive, args.seeds, settings, extra, not args.quiet)
+    write_outputs(args.out, report, results, f"PCA-{args.components}", not args.no_tensorboard)
+    _print_summary(args.out, report)
+    return 0

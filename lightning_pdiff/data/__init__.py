@@ -6,6 +6,7 @@ from lightning_pdiff.data.datamodules import (
     LatentDataModule,
     ParamStats,
     PolicyDataModule,
+    elite_batch,
     load_labels_json,
     save_labels_json,
 )
@@ -16,6 +17,7 @@ __all__ = [
     "LatentDataModule",
     "ParamStats",
     "PolicyDataModule",
+    "elite_batch",
     "load_labels_json",
     "save_labels_json",
 ]

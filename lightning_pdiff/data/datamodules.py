@@ -78,6 +78,22 @@ def save_labels_json(labels: list[str], path: str | Path) -> None:
     Path(path).write_text(json.dumps({str(i): s for i, s in enumerate(labels)}, indent=1))
 
 
+def elite_batch(archive: Archive, indices: np.ndarray, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """The elites at ``indices`` as one batch in the DataModules' format."""
+    sub = archive.select(indices)
+    batch: dict[str, Any] = {
+        "params": torch.from_numpy(sub.params).to(device),
+        "obs_mean": torch.from_numpy(np.asarray(sub.obs_mean, np.float32)).to(device),
+        "obs_var": torch.from_numpy(np.asarray(sub.obs_var, np.float32)).to(device),
+        "measures": torch.from_numpy(np.asarray(sub.measures, np.float32)).to(device),
+        "objective": torch.from_numpy(np.asarray(sub.objectives, np.float32)).to(device),
+        "index": torch.from_numpy(np.asarray(indices, np.int64)).to(device),
+    }
+    if sub.labels is not None:
+        batch["label"] = list(sub.labels)
+    return batch
+
+
 class ArchiveDataset(Dataset):
     """Elites of an archive as dicts of tensors.
 

@@ -63,12 +63,17 @@ def _read(path: Path, map_location: str | torch.device) -> dict[str, Any]:
         raise FileNotFoundError(f"{path}: no such checkpoint")
     if path.is_dir():
         raise CheckpointError(f"{path}: is a directory, not a checkpoint file (look in its checkpoints/ folder)")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    # torch.save writes a zip archive (or, in old versions, a pickle, which starts with the PROTO opcode).
+    if magic[:4] != b"PK\x03\x04" and magic[:1] != b"\x80":
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (neither a zip archive nor a pickle)")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as e:
+    except pickle.UnpicklingError:
         raise CheckpointError(
-            f"{path}: holds objects other than tensors and plain values, so it was not unpickled "
-            f"(weights_only=True refused it: {str(e).splitlines()[0]})"
+            f"{path}: holds objects other than tensors and plain values; it was not unpickled, since loading it "
+            "could run code from the file. Checkpoints written by pdiff fit never do"
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt?): {e}") from None
