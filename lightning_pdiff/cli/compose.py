@@ -134,14 +134,14 @@ def _report(args: argparse.Namespace, loaded: LoadedModel, archive_path: str, en
 
 def cmd_compose(args: argparse.Namespace) -> int:
     """Run the composition protocol and write the report and the plot."""
-    from lightning_pdiff.cli.sample import _open_ldm  # the same refusal of a VAE checkpoint as `pdiff sample`
+    from lightning_pdiff.models.loading import load_generator
     from lightning_pdiff.evaluation.compose import CompositionEvaluator, measures_over_time_figure, run_composition
     from lightning_pdiff.evaluation.plots import save_figure
 
     _check_settings(args)
     out = Path(args.out)
     refuse_existing(out / REPORT_NAME, args.overwrite)
-    loaded = _open_ldm(args.checkpoint)
+    loaded = load_generator(args.checkpoint)
     archive_path = _archive_path(args, loaded)
     archive = read(args, archive_path)
     pool = _condition_pool(args, loaded, archive)

@@ -29,19 +29,6 @@ if TYPE_CHECKING:  # imported when used: building the `pdiff` parser must not lo
 MAX_SEED = 2**32
 
 
-def _open_ldm(path: str) -> LoadedModel:
-    """The :class:`~lightning_pdiff.models.loading.LoadedModel` of a diffusion checkpoint."""
-    from lightning_pdiff.models.loading import load_model
-
-    loaded = load_model(path)
-    if loaded.kind != "ldm":
-        raise ValueError(
-            f"{path}: is a {loaded.kind.upper()} checkpoint, which cannot sample policies on its own; "
-            "pass a latent diffusion (LDM) checkpoint trained on top of it"
-        )
-    return loaded
-
-
 def _condition(args: argparse.Namespace, loaded: LoadedModel) -> dict[str, Any]:
     """``{"measures": [k floats]}`` or ``{"text": str}``, checked against the model's conditioning."""
     conditioning = loaded.conditioning
@@ -165,7 +152,9 @@ def cmd_sample(args: argparse.Namespace) -> int:
     refuse_existing(out, args.overwrite)
     if args.render is not None:
         refuse_existing(Path(args.render), args.overwrite)
-    loaded = _open_ldm(args.checkpoint)
+    from lightning_pdiff.models.loading import load_generator
+
+    loaded = load_generator(args.checkpoint)
     condition = _condition(args, loaded)
     archive, why_no_archive = _training_archive(loaded)
     env = _env_settings(args, loaded, archive, why_no_archive)

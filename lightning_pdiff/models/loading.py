@@ -137,3 +137,18 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Lo
         archive_path=None if archive is None else str(archive),
         epoch=ckpt.get("epoch"),
     )
+
+
+def load_generator(path: str | Path, map_location: str | torch.device = "cpu") -> LoadedModel:
+    """:func:`load_model` for commands that generate policies for new conditions: a VAE is refused.
+
+    Raises:
+        ValueError: the checkpoint is a VAE's (it reconstructs given policies but cannot sample new ones).
+    """
+    loaded = load_model(path, map_location)
+    if loaded.kind != "ldm":
+        raise CheckpointError(
+            f"{path}: is a {loaded.kind.upper()} checkpoint, which cannot sample policies on its own; "
+            "pass a latent diffusion (LDM) checkpoint trained on top of it"
+        )
+    return loaded
