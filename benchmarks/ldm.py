@@ -7,7 +7,9 @@ checkpoint, then times, at paper sizes (UNet base 64, (1, 2, 4), 600 cosine step
   measure conditioning and with text conditioning (a random encoder of Flan-T5-Small's shape and the byte
   tokenizer, or ``--text-encoder DIR`` for a real local one), fine-tuned end to end;
 * the bare UNet step (loss, backward, fused AdamW) for comparison with the research code's UNet alone;
-* sampling 50 latents with 100 DDIM steps (eta 0), without guidance and with guidance (two passes per step).
+* sampling 50 latents with 100 DDIM steps (eta 0), without guidance and with guidance (two passes per step),
+  through the sampling path (:class:`~lightning_pdiff.models.ldm.unet.SamplingUNet`), and once through the
+  module's forward at every step (the reference path, ``fast=False``) for comparison.
 
 The research code on a 2-core machine of this kind: 0.33 s per step (it re-encoded every batch through the VAE;
 its UNet alone 0.10 s) and 2.1 s for 50 latents x 100 DDIM steps. The last line printed is
@@ -162,7 +164,11 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
             lambda: model.sample_latents(measures, num_steps=100, guidance_scale=2.0), ns.repeats
         )
         decode_s, decode_cpu = _timed_wall_cpu(lambda: model.vae.decode(torch.randn(50, *model.latent_shape)), 3)
+        plain_s, plain_cpu = _timed_wall_cpu(
+            lambda: model.diffusion.sample(measures, model.latent_shape, 1.0, 100, 0.0, fast=False), ns.repeats
+        )
         print(f"sample 50 latents x 100 DDIM steps: wall {sample_s:.3f} s (process CPU {sample_cpu:.3f} s)")
+        print(f"  module forward at every step (fast=False): wall {plain_s:.3f} s (process CPU {plain_cpu:.3f} s)")
         print(f"  with guidance (2 passes per step, batched): wall {guided_s:.3f} s (process CPU {guided_cpu:.3f} s)")
         print(f"VAE decoding of 50 latents: wall {decode_s:.3f} s (process CPU {decode_cpu:.3f} s)")
 

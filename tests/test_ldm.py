@@ -3,6 +3,7 @@ guidance, and the LightningModule over a frozen VAE (latent scale, checkpoint, g
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 
 import lightning as L
@@ -21,6 +22,7 @@ from lightning_pdiff.models.ldm import (
     MapLinear,
     MeasureConditioner,
 )
+from lightning_pdiff.models.ldm.unet import SamplingUNet
 from lightning_pdiff.models.protocols import GeneratedPolicies, PolicyGenerator
 from lightning_pdiff.models.vae import VAEModule
 from lightning_pdiff.testing.fixtures import make_archive
@@ -76,6 +78,68 @@ def test_unet_shapes_paper_sizes_and_mask():
         ConditionalUNet(sample_size=4, channel_mult=(1, 2, 4, 8))
     with pytest.raises(ValueError, match="expected latents"):
         unet(torch.randn(3, 4, 8, 8), t, full)
+
+
+#: sha256 of the paper-size UNet's state-dict keys and shapes, as the checkpoints trained so far hold them: the
+#: sampling path reads these parameters and must not change the layout.
+PAPER_UNET_STATE_LAYOUT = "a45c50530522c74abe83602ff78bc73ec0af713d5069c3401721fbf04fd3449b"
+
+
+def _randomised(unet: ConditionalUNet, seed: int = 0) -> ConditionalUNet:
+    """Every parameter random (the zero-initialised output layers too), so that every path carries signal."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in unet.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * (0.1 if p.dim() > 1 else 0.5))
+    return unet.eval()
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        {},  # paper sizes: 3x3 convs at 4x4, dense layers at 2x2 and 1x1
+        TINY_UNET,
+        # an 8x8 latent: convs on two levels, a 2x2 middle (self-attention over 4 positions), 2 blocks per level
+        dict(sample_size=8, model_channels=16, norm_groups=8, num_heads=2, d_cond=16, num_res_blocks=2),
+        # a 2x2 latent with 3 channels: dense input and output layers, two transformer blocks
+        dict(sample_size=2, in_channels=3, model_channels=16, channel_mult=(1, 2), norm_groups=4, d_cond=16,
+             transformer_depth=2),
+    ],
+)
+@pytest.mark.parametrize("num_tokens", [1, 3])
+def test_sampling_unet_computes_the_module_forward(config, num_tokens):
+    unet = _randomised(ConditionalUNet(**config))
+    g = torch.Generator().manual_seed(1)
+    d_cond, b = unet.mid_attn.blocks[0].cross_attn.to_kv.in_features, 5
+    mask = torch.ones(b, num_tokens, dtype=torch.bool)
+    mask[:2, 1:] = False  # padded rows (text conditions of different lengths)
+    cond = Condition(torch.randn(b, num_tokens, d_cond, generator=g), mask)
+    x = torch.randn(b, unet.in_channels, unet.sample_size, unet.sample_size, generator=g)
+    fast = SamplingUNet(unet, cond, [594, 300, 0])
+    with torch.no_grad():
+        for t in (594, 300, 0):
+            expected = unet(x, torch.tensor([t]), cond)
+            assert expected.abs().max() > 0.1
+            torch.testing.assert_close(fast(x, t), expected, atol=2e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="expected latents"):
+        fast(x[:2], 0)
+    with pytest.raises(ValueError, match="eval mode"):
+        SamplingUNet(ConditionalUNet(**config, dropout=0.1).train(), cond, [0])
+
+
+def test_a_state_dict_saved_before_loads_and_samples_the_same(tmp_path):
+    layout = "\n".join(f"{k}:{tuple(v.shape)}" for k, v in ConditionalUNet().state_dict().items())
+    assert hashlib.sha256(layout.encode()).hexdigest() == PAPER_UNET_STATE_LAYOUT
+    trained = _randomised(ConditionalUNet(**TINY_UNET))
+    torch.save(trained.state_dict(), tmp_path / "unet.pt")
+    loaded = ConditionalUNet(**TINY_UNET)
+    loaded.load_state_dict(torch.load(tmp_path / "unet.pt", weights_only=True))  # strict: same keys and shapes
+    model = LatentDiffusion(loaded.eval(), MeasureConditioner(2, d_cond=16, hidden=16), DDPMScheduler(600))
+    measures = torch.rand(6, 2, generator=torch.Generator().manual_seed(0))
+    fast = model.sample(measures, (4, 4, 4), num_steps=20, generator=torch.Generator().manual_seed(2))
+    plain = model.sample(measures, (4, 4, 4), num_steps=20, generator=torch.Generator().manual_seed(2), fast=False)
+    assert fast.abs().max() > 0.5
+    torch.testing.assert_close(fast, plain, atol=1e-4, rtol=1e-4)
 
 
 # ---------------------------------------------------------------------------------------------- toy problem
@@ -144,6 +208,20 @@ def test_guidance_uses_the_trained_null_condition(toy_model):
     spread = {s: draws(s).std(0).pow(2).mean().sqrt().item() for s in (0.0, 1.0)}
     assert spread[0.0] > 0.15 and spread[1.0] < spread[0.0] / 3
     assert not torch.allclose(draws(3.0), draws(1.0), atol=1e-3)
+
+
+@pytest.mark.parametrize("guidance_scale, eta", [(1.0, 0.0), (3.0, 0.0), (1.0, 1.0)])
+def test_fast_sampling_gives_the_samples_of_the_plain_path(toy_model, guidance_scale, eta):
+    model, _ = toy_model
+    measures = torch.rand(16, 2, generator=torch.Generator().manual_seed(5))
+
+    def run(fast: bool) -> torch.Tensor:
+        gen = torch.Generator().manual_seed(11)
+        return model.sample(measures, (4, 4, 4), guidance_scale, 40, eta, generator=gen, fast=fast)
+
+    fast, plain = run(True), run(False)
+    assert plain.abs().max() > 0.5
+    torch.testing.assert_close(fast, plain, atol=1e-4, rtol=1e-4)
 
 
 def test_guidance_is_refused_when_the_null_condition_was_never_trained():

@@ -167,3 +167,41 @@ def test_ddpm_step_equals_ddim_step_with_eta_one():
         a = ddpm.step(out, t, x, generator=torch.Generator().manual_seed(t)).prev_sample
         b = ddim.step(out, t, x, generator=torch.Generator().manual_seed(t)).prev_sample
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddim_eta1", "ddpm"])
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_sample_loop_equals_stepping_the_scheduler(sampler, prediction_type):
+    """The loop's precomputed per-step coefficients take the same steps, and draw the same noise, as ``step``."""
+    kwargs = dict(num_train_steps=600, beta_schedule="cosine", prediction_type=prediction_type)
+    sched = DDPMScheduler(**kwargs) if sampler == "ddpm" else DDIMScheduler(**kwargs, eta=float(sampler == "ddim_eta1"))
+
+    def denoiser(x, t):
+        return torch.tanh(x) * (1 - t.float().view(-1, 1) / 600)
+
+    noise = torch.randn(6, 3, generator=torch.Generator().manual_seed(0))
+    out = sample_loop(sched, denoiser, noise, 30, generator=torch.Generator().manual_seed(1))
+    gen, x = torch.Generator().manual_seed(1), noise
+    for t in sched.timesteps.tolist():
+        x = sched.step(denoiser(x, torch.full((6,), t)), t, x, generator=gen).prev_sample
+    torch.testing.assert_close(out, x, atol=1e-5, rtol=1e-5)
+
+
+def test_step_matches_the_closed_forms():
+    """DDIM: sqrt(ab_prev) x0 + sqrt(1 - ab_prev - sigma^2) eps; DDPM: the posterior mean coef_x0 x0 + coef_xt x_t."""
+    x, out = torch.randn(4, 5), torch.randn(4, 5)
+    ddim, ddpm = DDIMScheduler(600, "cosine"), DDPMScheduler(600, "cosine")
+    for sched in (ddim, ddpm):
+        sched.set_timesteps(100)
+    for t in (594, 300, 6, 0):
+        ab_t = ddim.alphas_cumprod[t].double()
+        ab_prev = ddim.alphas_cumprod[t - 6].double() if t >= 6 else torch.tensor(1.0, dtype=torch.float64)
+        x0 = (x.double() - (1 - ab_t).sqrt() * out.double()) / ab_t.sqrt()
+        expected = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * out.double()
+        got = ddim.step(out, t, x).prev_sample.double()
+        torch.testing.assert_close(got, expected, atol=1e-4 * (1 + expected.abs().max().item()), rtol=1e-5)
+        beta = 1 - ab_t / ab_prev
+        mean = ab_prev.sqrt() * beta / (1 - ab_t) * x0 + (1 - beta).sqrt() * (1 - ab_prev) / (1 - ab_t) * x.double()
+        if t == 0:  # the last DDPM step adds no noise
+            torch.testing.assert_close(ddpm.step(out, t, x).prev_sample.double(), mean, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(ddpm.step(out, t, x).pred_original_sample.double(), x0, atol=1e-3, rtol=1e-4)

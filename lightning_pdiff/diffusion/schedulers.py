@@ -160,21 +160,39 @@ class NoiseSchedule:
         return t.to(device)
 
     # ------------------------------------------------------------------ sampling helpers
+    def _prediction_coefficients(self, alpha_bar: float) -> tuple[float, float, float, float]:
+        """``(p, q, r, u)`` with ``x_0 = p * sample + q * output`` and ``eps = r * sample + u * output`` at a step
+        with ``alpha_bar``: every prediction type is linear in the sample and the model output."""
+        a, s = math.sqrt(alpha_bar), math.sqrt(1.0 - alpha_bar)
+        if self.prediction_type == "epsilon":
+            return 1.0 / a, -s / a, 0.0, 1.0
+        if self.prediction_type == "sample":
+            return 0.0, 1.0, 1.0 / s, -a / s
+        return a, -s, s, a
+
     def _split_prediction(
         self, model_output: torch.Tensor, sample: torch.Tensor, alpha_bar: float
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x_0 estimate, epsilon estimate)`` from the model output at a step with ``alpha_bar``."""
-        a, s = math.sqrt(alpha_bar), math.sqrt(1.0 - alpha_bar)
-        if self.prediction_type == "epsilon":
-            eps = model_output
-            x0 = (sample - s * eps) / a
-        elif self.prediction_type == "sample":
-            x0 = model_output
-            eps = (sample - a * x0) / s
-        else:
-            x0 = a * sample - s * model_output
-            eps = a * model_output + s * sample
-        return x0, eps
+        p, q, r, u = self._prediction_coefficients(alpha_bar)
+        return p * sample + q * model_output, r * sample + u * model_output
+
+    def _take_step(
+        self,
+        coefficients: tuple[float, float, float],
+        model_output: torch.Tensor,
+        timestep: int,
+        sample: torch.Tensor,
+        generator: torch.Generator | None,
+    ) -> SchedulerOutput:
+        """A sampler's step from its :meth:`step_coefficients` ``(c_sample, c_output, noise_std)``:
+        ``c_sample * sample + c_output * model_output + noise_std * N(0, I)``."""
+        c_sample, c_out, std = coefficients
+        prev = c_sample * sample + c_out * model_output
+        if std > 0:
+            prev = prev + std * _randn_like(sample, generator)
+        x0, _ = self._split_prediction(model_output, sample, self._alpha_bars(timestep)[0])
+        return SchedulerOutput(prev, x0)
 
     def set_timesteps(self, num_inference_steps: int) -> None:
         """Choose the steps a sampling loop visits: ``(n - 1) * k, ..., k, 0`` with ``k = T // n``, noisiest first.
@@ -211,6 +229,17 @@ class DDPMScheduler(NoiseSchedule):
     Arguments as :class:`NoiseSchedule`.
     """
 
+    def step_coefficients(self, timestep: int) -> tuple[float, float, float]:
+        """The posterior mean ``coef_x0 * x_0 + coef_xt * x_t`` as a combination of the sample and the model
+        output, and the posterior std (zero at the last step)."""
+        ab_t, ab_prev = self._alpha_bars(timestep)
+        p, q, _, _ = self._prediction_coefficients(ab_t)
+        beta = 1.0 - ab_t / ab_prev
+        coef_x0 = math.sqrt(ab_prev) * beta / (1.0 - ab_t)
+        coef_xt = math.sqrt(1.0 - beta) * (1.0 - ab_prev) / (1.0 - ab_t)
+        std = 0.0 if timestep - self.step_ratio < 0 else math.sqrt((1.0 - ab_prev) / (1.0 - ab_t) * beta)
+        return coef_x0 * p + coef_xt, coef_x0 * q, std
+
     def step(
         self, model_output: torch.Tensor, timestep: int, sample: torch.Tensor, generator: torch.Generator | None = None
     ) -> SchedulerOutput:
@@ -222,16 +251,8 @@ class DDPMScheduler(NoiseSchedule):
             sample: ``(B, ...)`` ``x_t``.
             generator: Source of the step's noise.
         """
-        ab_t, ab_prev = self._alpha_bars(int(timestep))
-        x0, _ = self._split_prediction(model_output, sample, ab_t)
-        beta = 1.0 - ab_t / ab_prev
-        coef_x0 = math.sqrt(ab_prev) * beta / (1.0 - ab_t)
-        coef_xt = math.sqrt(1.0 - beta) * (1.0 - ab_prev) / (1.0 - ab_t)
-        mean = coef_x0 * x0 + coef_xt * sample
-        if int(timestep) - self.step_ratio < 0:
-            return SchedulerOutput(mean, x0)  # the last step adds no noise
-        var = (1.0 - ab_prev) / (1.0 - ab_t) * beta
-        return SchedulerOutput(mean + math.sqrt(var) * _randn_like(sample, generator), x0)
+        t = int(timestep)
+        return self._take_step(self.step_coefficients(t), model_output, t, sample, generator)
 
 
 class DDIMScheduler(NoiseSchedule):
@@ -260,6 +281,17 @@ class DDIMScheduler(NoiseSchedule):
             raise ValueError(f"eta must be in [0, 1], got {eta}")
         self.eta = eta
 
+    def step_coefficients(self, timestep: int, eta: float | None = None) -> tuple[float, float, float]:
+        """``prev = sqrt(ab_prev) * x_0 + sqrt(1 - ab_prev - sigma^2) * eps + sigma * z`` as a combination of the
+        sample and the model output; ``eta`` overrides the constructor's."""
+        eta = self.eta if eta is None else eta
+        ab_t, ab_prev = self._alpha_bars(timestep)
+        p, q, r, u = self._prediction_coefficients(ab_t)
+        var = (1.0 - ab_prev) / (1.0 - ab_t) * (1.0 - ab_t / ab_prev)
+        sigma = eta * math.sqrt(max(var, 0.0))
+        c_x0, c_eps = math.sqrt(ab_prev), math.sqrt(max(1.0 - ab_prev - sigma**2, 0.0))
+        return c_x0 * p + c_eps * r, c_x0 * q + c_eps * u, sigma
+
     def step(
         self,
         model_output: torch.Tensor,
@@ -277,15 +309,8 @@ class DDIMScheduler(NoiseSchedule):
             generator: Source of the step's noise (unused when ``eta == 0``).
             eta: Overrides the constructor's ``eta`` for this step.
         """
-        eta = self.eta if eta is None else eta
-        ab_t, ab_prev = self._alpha_bars(int(timestep))
-        x0, eps = self._split_prediction(model_output, sample, ab_t)
-        var = (1.0 - ab_prev) / (1.0 - ab_t) * (1.0 - ab_t / ab_prev)
-        sigma = eta * math.sqrt(max(var, 0.0))
-        prev = math.sqrt(ab_prev) * x0 + math.sqrt(max(1.0 - ab_prev - sigma**2, 0.0)) * eps
-        if sigma > 0:
-            prev = prev + sigma * _randn_like(sample, generator)
-        return SchedulerOutput(prev, x0)
+        t = int(timestep)
+        return self._take_step(self.step_coefficients(t, eta), model_output, t, sample, generator)
 
 
 Sampler = DDPMScheduler | DDIMScheduler
@@ -311,8 +336,16 @@ def sample_loop(
         ``(B, ...)`` samples ``x_0``.
     """
     scheduler.set_timesteps(num_inference_steps)
+    # Everything but the denoiser call is fixed before the loop: each step is then two tensor ops (and a draw of
+    # noise for stochastic samplers), with the per-step coefficients of ``scheduler.step``.
+    plan = [
+        (torch.full((noise.shape[0],), t, dtype=torch.long, device=noise.device), *scheduler.step_coefficients(t))
+        for t in scheduler.timesteps.tolist()
+    ]
     x = noise
-    for t in scheduler.timesteps.tolist():
-        t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
-        x = scheduler.step(denoiser(x, t_batch), t, x, generator=generator).prev_sample
+    for t_batch, c_sample, c_out, std in plan:
+        out = denoiser(x, t_batch)
+        x = torch.mul(x, c_sample).add_(out, alpha=c_out)
+        if std > 0:
+            x.add_(_randn_like(x, generator), alpha=std)
     return x

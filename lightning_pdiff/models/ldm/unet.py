@@ -17,7 +17,7 @@ throughout and nearest upsampling needs about 18 M.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -347,6 +347,349 @@ class ConditionalUNet(nn.Module):
         return self.out(h)
 
 
+# ---------------------------------------------------------------------------------------------- sampling path
+# Sampling calls the same network 100 times on one batch with one condition. The classes below evaluate
+# ConditionalUNet's function (its own parameters, read when a sampler is built; nothing is saved) with the work that
+# does not change across steps done once, and in a layout that suits these tiny maps: activations are
+# ``(B, H * W, C)`` ("NHWC"), so the 3x3 convs run on channels-last views, per-position linear maps (skip
+# projections, the 2x2 (transposed) convs) are single matmuls, and the dense layers of the 2x2 and 1x1 levels are
+# the MapLinear weights with their rows and columns permuted into that order. In detail:
+#
+# * time: the SiLU-activated time embedding and every ResBlock's projection of it, for all the sampler's steps,
+#   folded into the bias of the layer it is added to;
+# * condition: cross-attention to a single token (one measure token, or a guided batch of them) is the value of
+#   that token for every query (as in Attention.forward), so to_out(value) is computed once; with a 1x1 middle,
+#   self-attention is over one position and to_out . value is one matrix;
+# * GroupNorm (+ SiLU): the group statistics are two small matmuls with a group-averaging matrix (two-pass: the
+#   mean, then the mean square deviation); oneDNN's GroupNorm costs ~0.1 ms per call on these maps, mostly
+#   per-group overhead;
+# * the input and output 3x3 convs (4 latent channels in or out) as one dense matmul each, and the ResBlock skip
+#   projections accumulated into the output layer's matmul.
+#
+# Everything is exact in real arithmetic; in float32 the outputs match the module's forward to rounding.
+
+
+def _positions_first(t: torch.Tensor) -> torch.Tensor:
+    """``(B, C, H, W)`` -> contiguous ``(B, H * W, C)`` (a view of channels-last tensors)."""
+    return t.permute(0, 2, 3, 1).reshape(t.shape[0], -1, t.shape[1]).contiguous()
+
+
+def _sc_order(t: torch.Tensor, channels: int) -> torch.Tensor:
+    """A ``(..., C * S)`` vector in MapLinear's (channel, position) order -> (position, channel) order."""
+    return t.unflatten(-1, (channels, -1)).transpose(-1, -2).flatten(-2)
+
+
+class _GroupNormAct:
+    """``nn.GroupNorm`` (then SiLU, if asked) on ``(B, S, C)`` activations.
+
+    Per-row reductions over a few elements and broadcasts over the innermost dim are slow on CPU, so the group
+    statistics go through per-channel sums over the positions (a reduction of the outer dim) and two small
+    matmuls: with the ``(C, G)`` group-averaging matrix to the groups, and with the ``(G, C)`` one-hot matrix back
+    to the channels (times the GroupNorm weight, for the scale). Two passes, as ``nn.GroupNorm``: the mean, then
+    the mean square deviation from it.
+    """
+
+    def __init__(self, norm: nn.GroupNorm, positions: int, silu: bool) -> None:
+        groups, channels = norm.num_groups, norm.num_channels
+        one_hot = F.one_hot(torch.arange(channels, device=norm.weight.device) // (channels // groups), groups)
+        one_hot = one_hot.to(norm.weight.dtype)
+        self.average = one_hot / (positions * channels // groups)  # (C, G)
+        self.expand = one_hot.t().contiguous()  # (G, C)
+        self.scale = self.expand * norm.weight.detach() if norm.affine else self.expand
+        self.bias = norm.bias.detach() if norm.affine else None
+        self.eps, self.silu, self.positions = norm.eps, silu, positions
+
+    def _channel_sums(self, x: torch.Tensor) -> torch.Tensor:
+        return x.sum(1) if self.positions > 1 else x.view(x.shape[0], -1)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        mean = torch.mm(torch.mm(self._channel_sums(x), self.average), self.expand)
+        centred = x - mean.unsqueeze(1)
+        var = torch.mm(self._channel_sums(centred.square()), self.average)
+        scale = torch.mm(var.add_(self.eps).rsqrt_(), self.scale).unsqueeze(1)
+        y = centred.mul_(scale) if self.bias is None else torch.addcmul(self.bias, centred, scale)
+        return F.silu(y, inplace=True) if self.silu else y
+
+
+class _Dense:
+    """A linear map of whole ``(B, S, C)`` maps as one matmul: ``x.view(B, -1) @ weight_t + bias``."""
+
+    def __init__(self, weight_t: torch.Tensor, bias: torch.Tensor | None, out_channels: int) -> None:
+        self.weight_t, self.bias, self.out_channels = weight_t, bias, out_channels
+
+    @classmethod
+    def of(cls, layer: MapLinear, in_channels: int, nchw_in: bool = False, nchw_out: bool = False) -> "_Dense":
+        """A MapLinear with its columns and rows permuted from (channel, position) to (position, channel) order,
+        except for NCHW inputs or outputs."""
+        w = layer.linear.weight.detach()
+        c_out = layer.out_channels
+        w = w.view(c_out, w.shape[0] // c_out, in_channels, w.shape[1] // in_channels)
+        w = w.permute(*((0, 1) if nchw_out else (1, 0)), *((2, 3) if nchw_in else (3, 2)))
+        bias = layer.linear.bias.detach()
+        weight_t = w.reshape(layer.linear.out_features, -1).t().contiguous()
+        return cls(weight_t, bias if nchw_out else _sc_order(bias, c_out), c_out)
+
+    @classmethod
+    def of_conv(cls, conv: nn.Conv2d, size: int, nchw_in: bool, nchw_out: bool) -> "_Dense":
+        """A conv on a ``size x size`` map as a dense matrix: the conv of each basis vector (exact), for inputs and
+        outputs in NCHW or (position, channel) order."""
+        n = conv.in_channels * size * size
+        basis = torch.eye(n, dtype=conv.weight.dtype, device=conv.weight.device)
+        if nchw_in:
+            basis = basis.view(n, conv.in_channels, size, size)
+        else:
+            basis = basis.view(n, size, size, conv.in_channels).permute(0, 3, 1, 2)
+        cols = F.conv2d(basis, conv.weight.detach(), None, conv.stride, conv.padding)
+        positions = cols.shape[2] * cols.shape[3]
+        weight_t = cols.flatten(1) if nchw_out else _positions_first(cols).flatten(1)
+        bias = conv.bias.detach()
+        bias = bias.repeat_interleave(positions) if nchw_out else bias.repeat(positions)
+        return cls(weight_t, bias, conv.out_channels)
+
+    def __call__(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        b = x.shape[0]
+        out = torch.addmm(self.bias if bias is None else bias, x.reshape(b, -1), self.weight_t)
+        return out.view(b, -1, self.out_channels)
+
+
+class _Conv3x3:
+    """A padded conv on ``(B, S, C)`` activations through a channels-last view."""
+
+    def __init__(self, conv: nn.Conv2d, size: int) -> None:
+        self.weight = conv.weight.detach().contiguous(memory_format=torch.channels_last)
+        self.bias, self.size, self.padding = conv.bias.detach(), size, conv.padding
+        self.out_channels = conv.out_channels
+
+    def __call__(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        b, s = x.shape[0], self.size
+        nchw = x.view(b, s, s, -1).permute(0, 3, 1, 2)
+        return _positions_first(F.conv2d(nchw, self.weight, self.bias if bias is None else bias, 1, self.padding))
+
+
+def _spatial(layer: nn.Module, in_channels: int, size: int) -> _Dense | _Conv3x3:
+    return _Dense.of(layer, in_channels) if isinstance(layer, MapLinear) else _Conv3x3(layer, size)
+
+
+class _Resample:
+    """A 2x2 stride-2 conv (``up=False``) or transposed conv (``up=True``) on ``(B, S, C)`` activations: one matmul
+    over the positions' 2x2 blocks, and a copy to move the blocks to or from their places in the map."""
+
+    def __init__(self, conv: nn.Conv2d | nn.ConvTranspose2d, size: int, up: bool) -> None:
+        w = conv.weight.detach()
+        self.size, self.up, self.out_channels = size, up, conv.out_channels
+        if up:  # (Cin, Cout, dy, dx) -> (Cin, (dy, dx, Cout))
+            self.weight_t, self.bias = w.permute(0, 2, 3, 1).flatten(1).contiguous(), conv.bias.detach().repeat(4)
+        else:  # (Cout, Cin, dy, dx) -> ((dy, dx, Cin), Cout)
+            self.weight_t, self.bias = w.permute(2, 3, 1, 0).flatten(0, 2).contiguous(), conv.bias.detach()
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, n = x.shape[0], x.shape[2], self.size // 2 if not self.up else self.size
+        if self.up:  # (B, n * n, C) -> rows of 2x2 output blocks -> (B, 2n * 2n, Cout)
+            blocks = torch.addmm(self.bias, x.reshape(-1, c), self.weight_t)
+            blocks = blocks.view(b, n, n, 2, 2, self.out_channels).transpose(2, 3)
+            return blocks.reshape(b, 4 * n * n, self.out_channels)
+        blocks = x.view(b, n, 2, n, 2, c).transpose(2, 3).reshape(b * n * n, 4 * c)
+        return torch.addmm(self.bias, blocks, self.weight_t).view(b, n * n, self.out_channels)
+
+
+def _resampler(layer: nn.Module, in_channels: int, size: int, up: bool) -> Callable[[torch.Tensor], torch.Tensor]:
+    if isinstance(layer, nn.Identity):
+        return lambda x: x
+    if isinstance(layer, MapLinear):
+        return _Dense.of(layer, in_channels)
+    return _Resample(layer, size, up)
+
+
+class _ResBlockStep:
+    """A ResBlock on ``(B, S, C)`` activations, its time projection precomputed for every sampling step."""
+
+    def __init__(self, block: ResBlock, in_channels: int, size: int, emb: torch.Tensor) -> None:
+        positions = size * size
+        self.norm1 = _GroupNormAct(block.in_layers[0], positions, silu=True)
+        self.layer1 = _spatial(block.in_layers[2], in_channels, size)
+        self.norm2 = _GroupNormAct(block.out_layers[0], positions, silu=True)
+        self.layer2 = _spatial(block.out_layers[3], self.layer1.out_channels, size)
+        # The time projection is added right after layer1: into its bias, one row per step.
+        proj = F.linear(emb, block.emb_proj.weight, block.emb_proj.bias)
+        if isinstance(self.layer1, _Dense):
+            proj = proj.repeat(1, positions)
+        self.bias1 = proj + self.layer1.bias
+        self.skip_weight_t = None
+        if not isinstance(block.skip, nn.Identity):  # accumulated into the output layer's result, biases summed
+            self.skip_weight_t = block.skip.weight.detach().t().contiguous()
+            skip_bias = block.skip.bias.detach()
+            self.layer2.bias = self.layer2.bias + (skip_bias.repeat(positions) if isinstance(self.layer2, _Dense)
+                                                   else skip_bias)
+
+    def __call__(self, x: torch.Tensor, step: int) -> torch.Tensor:
+        out = self.layer2(self.norm2(self.layer1(self.norm1(x), self.bias1[step])))
+        if self.skip_weight_t is None:
+            return out.add_(x)
+        out.view(-1, out.shape[2]).addmm_(x.reshape(-1, x.shape[2]), self.skip_weight_t)
+        return out
+
+
+class _Linear:
+    """``nn.Linear`` as ``addmm`` with a contiguous ``(in, out)`` weight: MKL runs these small-batch matmuls about
+    a fifth faster in that layout than with the transposed view that ``F.linear`` passes it."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None) -> None:
+        self.weight_t = weight.detach().t().contiguous()
+        self.bias = None if bias is None else bias.detach()
+
+    @classmethod
+    def of(cls, linear: nn.Linear) -> "_Linear":
+        return cls(linear.weight, linear.bias)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        rows = x.reshape(-1, x.shape[-1])
+        out = torch.mm(rows, self.weight_t) if self.bias is None else torch.addmm(self.bias, rows, self.weight_t)
+        return out.view(*x.shape[:-1], -1)
+
+
+def _layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    return F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+class _TransformerBlockStep:
+    """A TransformerBlock for one condition: cross-attention to a single token is that token's projected value
+    for every query, computed once; self-attention over a single position is ``to_out(value(x))``, one matrix."""
+
+    def __init__(self, block: TransformerBlock, positions: int, cond: Condition) -> None:
+        self.block, self.cond = block, cond
+        d = block.norm1.normalized_shape[0]
+        self.cross = None
+        if cond.tokens.shape[1] == 1:
+            attn = block.cross_attn
+            self.cross = attn.to_out(F.linear(cond.tokens, attn.to_kv.weight[d:]))  # (B, 1, d)
+        self.self_attn = None
+        if positions == 1:
+            sa = block.self_attn
+            self.self_attn = _Linear(sa.to_out.weight @ sa.to_kv.weight[d:], sa.to_out.bias)
+        self.ff_in, self.ff_out = _Linear.of(block.ff[0]), _Linear.of(block.ff[2])
+        self.gelu = block.ff[1].approximate
+
+    def __call__(self, h: torch.Tensor) -> torch.Tensor:
+        block = self.block
+        if self.self_attn is None:
+            n = block.norm1(h)
+            h = h + block.self_attn(n, n)
+        else:
+            h = self.self_attn(_layer_norm(block.norm1, h)).add_(h)
+        if self.cross is None:
+            h = h + block.cross_attn(block.norm2(h), self.cond.tokens, self.cond.mask)
+        else:
+            h = h.add_(self.cross)
+        ff = self.ff_out(F.gelu(self.ff_in(_layer_norm(block.norm3, h)), approximate=self.gelu))
+        return ff.add_(h)
+
+
+class _TransformerStep:
+    """A SpatialTransformer on ``(B, S, C)`` activations (already its token layout) for one condition."""
+
+    def __init__(self, st: SpatialTransformer, positions: int, cond: Condition) -> None:
+        self.norm = _GroupNormAct(st.norm, positions, silu=False)
+        self.proj_in, self.proj_out = _Linear.of(st.proj_in), _Linear.of(st.proj_out)
+        self.blocks = [_TransformerBlockStep(block, positions, cond) for block in st.blocks]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.proj_in(self.norm(x))
+        for block in self.blocks:
+            h = block(h)
+        return self.proj_out(h).add_(x)
+
+
+def _dropout_active(module: nn.Module) -> bool:
+    return any(isinstance(m, nn.Dropout) and m.p > 0 and m.training for m in module.modules())
+
+
+class SamplingUNet:
+    """A :class:`ConditionalUNet` evaluated for one sampling run: one batch of conditions and a known set of
+    steps, with everything that does not change across steps precomputed (see the notes above).
+
+    ``sampler(x, t)`` equals ``unet(x, torch.tensor([t]), cond)`` to float rounding, several times faster on
+    CPU. It reads the network's parameters when built, so build a new one after changing them.
+
+    Args:
+        unet: The network, in eval mode (or without active dropout).
+        cond: The conditions of the batch, ``B`` rows (guided sampling: the conditional and null rows together).
+        timesteps: The steps it will be called at.
+    """
+
+    def __init__(self, unet: ConditionalUNet, cond: Condition, timesteps: Sequence[int]) -> None:
+        if _dropout_active(unet):
+            raise ValueError("the sampling path has no dropout: put the network in eval mode")
+        p = unet.conv_in.weight if isinstance(unet.conv_in, nn.Conv2d) else unet.conv_in.linear.weight
+        self.batch_size = cond.batch_size
+        self.steps = {int(t): i for i, t in enumerate(timesteps)}
+        size, ch = unet.sample_size, unet.in_channels
+        self.in_shape = (ch, size, size)
+        with torch.no_grad():
+            t = torch.tensor(list(self.steps), device=p.device)
+            emb = F.silu(unet.time_embed(timestep_embedding(t, unet.model_channels).to(p.dtype)))
+            self.conv_in = self._input_layer(unet.conv_in, size)
+            self.down: list[tuple[list[_ResBlockStep], Callable[[torch.Tensor], torch.Tensor]]] = []
+            for blocks, down in zip(unet.down_blocks, unet.downsamples):
+                steps = [_ResBlockStep(block, block.in_layers[0].num_channels, size, emb) for block in blocks]
+                self.down.append((steps, _resampler(down, blocks[-1].emb_proj.out_features, size, up=False)))
+                size = size if isinstance(down, nn.Identity) else size // 2
+            ch = unet.mid_in.emb_proj.out_features
+            self.mid_in = _ResBlockStep(unet.mid_in, ch, size, emb)
+            self.mid_attn = _TransformerStep(unet.mid_attn, size * size, cond)
+            self.mid_out = _ResBlockStep(unet.mid_out, ch, size, emb)
+            self.up: list[tuple[list[_ResBlockStep], Callable[[torch.Tensor], torch.Tensor]]] = []
+            for blocks, up in zip(unet.up_blocks, unet.upsamples):
+                steps = [_ResBlockStep(block, block.in_layers[0].num_channels, size, emb) for block in blocks]
+                self.up.append((steps, _resampler(up, blocks[-1].emb_proj.out_features, size, up=True)))
+                size = size if isinstance(up, nn.Identity) else size * 2
+            self.out_norm = _GroupNormAct(unet.out[0], size * size, silu=True)
+            self.out_layer = self._output_layer(unet.out[2], unet.out[0].num_channels, size)
+
+    @staticmethod
+    def _small(conv: nn.Conv2d, size: int) -> bool:
+        """Whether a conv runs faster as a dense matmul: oneDNN is slow with few channels (the latent side), and
+        on a map of at most 16 positions the dense matrix has at most 16 / 9 times the conv's multiplies."""
+        return size * size <= 16 and min(conv.in_channels, conv.out_channels) < 16
+
+    @classmethod
+    def _input_layer(cls, layer: nn.Module, size: int) -> Callable[[torch.Tensor], torch.Tensor]:
+        """NCHW latents -> ``(B, S, C)``."""
+        if isinstance(layer, MapLinear):
+            return _Dense.of(layer, layer.linear.in_features // size**2, nchw_in=True)
+        if cls._small(layer, size):
+            return _Dense.of_conv(layer, size, nchw_in=True, nchw_out=False)
+        return lambda x: _positions_first(layer(x))
+
+    @classmethod
+    def _output_layer(cls, layer: nn.Module, channels: int, size: int) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``(B, S, C)`` -> NCHW, in any shape that views as the output's."""
+        if isinstance(layer, MapLinear):
+            return _Dense.of(layer, channels, nchw_out=True)
+        if cls._small(layer, size):
+            return _Dense.of_conv(layer, size, nchw_in=False, nchw_out=True)
+        conv = _Conv3x3(layer, size)
+        return lambda h: conv(h).transpose(1, 2).contiguous()
+
+    def __call__(self, x: torch.Tensor, timestep: int) -> torch.Tensor:
+        """``(B, C, H, W)`` latents at ``timestep`` (one of the steps given at construction) -> model output."""
+        if tuple(x.shape) != (self.batch_size, *self.in_shape):
+            raise ValueError(f"expected latents {(self.batch_size, *self.in_shape)}, got {tuple(x.shape)}")
+        step = self.steps[timestep]
+        h = self.conv_in(x)
+        skips = []
+        for blocks, down in self.down:
+            for block in blocks:
+                h = block(h, step)
+                skips.append(h)
+            h = down(h)
+        h = self.mid_out(self.mid_attn(self.mid_in(h, step)), step)
+        for blocks, up in self.up:
+            for block in blocks:
+                h = block(torch.cat([h, skips.pop()], dim=2), step)
+            h = up(h)
+        return self.out_layer(self.out_norm(h)).view(x.shape)
+
+
 class LatentDiffusion(nn.Module):
     """A conditional diffusion model over latents: network, conditioner and noise schedule, with the training loss
     and classifier-free-guided DDIM sampling.
@@ -420,6 +763,7 @@ class LatentDiffusion(nn.Module):
         num_steps: int = 100,
         eta: float = 0.0,
         generator: torch.Generator | None = None,
+        fast: bool = True,
     ) -> torch.Tensor:
         """Sample latents with DDIM, optionally with classifier-free guidance.
 
@@ -434,6 +778,9 @@ class LatentDiffusion(nn.Module):
             num_steps: DDIM steps (paper: 100).
             eta: DDIM noise scale (paper: 0, deterministic given the initial noise).
             generator: Source of the initial noise (and of the step noise when ``eta > 0``).
+            fast: Evaluate the network through a :class:`SamplingUNet` (the same function, with the per-run
+                constants precomputed); False calls the module's forward at every step. Ignored (False) while
+                dropout is active.
 
         Returns:
             ``(B, C, H, W)`` latents in the scaled units the model was trained on.
@@ -452,16 +799,27 @@ class LatentDiffusion(nn.Module):
         device = self.conditioner.device
         if guidance_scale != 1.0:
             cond = Condition.cat([cond, self.conditioner.null(b, cond.tokens.shape[1])])
+        sampler = self.sampler(eta)
+        sampler.set_timesteps(num_steps)
+        if fast and not _dropout_active(self.unet):
+            net = SamplingUNet(self.unet, cond, sampler.timesteps.tolist())
+
+            def model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                return net(x, int(t[0]))
+
+        else:
+
+            def model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                return self.unet(x, t[:1], cond)  # every row is at the same step: one time embedding
 
         def denoise(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            t = t[:1]  # every row is at the same step: one time embedding for the batch
             if guidance_scale == 1.0:
-                return self.unet(x, t, cond)
-            out_cond, out_null = self.unet(torch.cat([x, x]), t, cond).chunk(2)
+                return model(x, t)
+            out_cond, out_null = model(torch.cat([x, x]), t).chunk(2)
             return out_null + guidance_scale * (out_cond - out_null)
 
         noise = _randn(torch.empty(b, *latent_shape, device=device), generator)
-        return sample_loop(self.sampler(eta), denoise, noise, num_steps, generator)
+        return sample_loop(sampler, denoise, noise, num_steps, generator)
 
 
 def _rand(n: int, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
