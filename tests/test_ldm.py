@@ -123,6 +123,8 @@ def test_sampling_unet_computes_the_module_forward(config, num_tokens):
             torch.testing.assert_close(fast(x, t), expected, atol=2e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="expected latents"):
         fast(x[:2], 0)
+    with pytest.raises(ValueError, match="timestep 6 is not one"):
+        fast(x, 6)
     with pytest.raises(ValueError, match="eval mode"):
         SamplingUNet(ConditionalUNet(**config, dropout=0.1).train(), cond, [0])
 

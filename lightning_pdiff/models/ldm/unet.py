@@ -12,6 +12,9 @@ larger than 2x2 (:class:`MapLinear` below that), 2x2 stride-2 (transposed) convs
 the channels on the way up, instead of 3x3 convs after nearest upsampling, and one up block per level instead of
 two. At paper sizes that is 4.0 M parameters and 7.0 M multiply-adds per latent; the same layout with 3x3 convs
 throughout and nearest upsampling needs about 18 M.
+
+Sampling evaluates the network through :class:`SamplingUNet`, the same function with the work that does not change
+across a sampling run's steps done once (see the notes above it); training uses the modules' forward.
 """
 
 from __future__ import annotations
@@ -397,7 +400,8 @@ class _GroupNormAct:
         self.expand = one_hot.t().contiguous()  # (G, C)
         self.scale = self.expand * norm.weight.detach() if norm.affine else self.expand
         self.bias = norm.bias.detach() if norm.affine else None
-        self.eps, self.silu, self.positions = norm.eps, silu, positions
+        self.eps = torch.full((groups,), norm.eps, dtype=one_hot.dtype, device=one_hot.device)
+        self.silu, self.positions = silu, positions
 
     def _channel_sums(self, x: torch.Tensor) -> torch.Tensor:
         return x.sum(1) if self.positions > 1 else x.view(x.shape[0], -1)
@@ -405,8 +409,8 @@ class _GroupNormAct:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         mean = torch.mm(torch.mm(self._channel_sums(x), self.average), self.expand)
         centred = x - mean.unsqueeze(1)
-        var = torch.mm(self._channel_sums(centred.square()), self.average)
-        scale = torch.mm(var.add_(self.eps).rsqrt_(), self.scale).unsqueeze(1)
+        var = torch.addmm(self.eps, self._channel_sums(centred.square()), self.average)  # plus eps
+        scale = torch.mm(var.rsqrt_(), self.scale).unsqueeze(1)
         y = centred.mul_(scale) if self.bias is None else torch.addcmul(self.bias, centred, scale)
         return F.silu(y, inplace=True) if self.silu else y
 
@@ -419,32 +423,31 @@ class _Dense:
 
     @classmethod
     def of(cls, layer: MapLinear, in_channels: int, nchw_in: bool = False, nchw_out: bool = False) -> "_Dense":
-        """A MapLinear with its columns and rows permuted from (channel, position) to (position, channel) order,
-        except for NCHW inputs or outputs."""
+        """A MapLinear, its input and output in (position, channel) order unless NCHW ones are asked for."""
         w = layer.linear.weight.detach()
         c_out = layer.out_channels
-        w = w.view(c_out, w.shape[0] // c_out, in_channels, w.shape[1] // in_channels)
-        w = w.permute(*((0, 1) if nchw_out else (1, 0)), *((2, 3) if nchw_in else (3, 2)))
+        w = w.view(c_out, w.shape[0] // c_out, in_channels, w.shape[1] // in_channels)  # (Cout, So, Cin, Si)
+        weight_t = w.permute(*((2, 3) if nchw_in else (3, 2)), *((0, 1) if nchw_out else (1, 0)))
         bias = layer.linear.bias.detach()
-        weight_t = w.reshape(layer.linear.out_features, -1).t().contiguous()
-        return cls(weight_t, bias if nchw_out else _sc_order(bias, c_out), c_out)
+        return cls(weight_t.reshape(w.shape[2] * w.shape[3], -1), bias if nchw_out else _sc_order(bias, c_out), c_out)
 
     @classmethod
     def of_conv(cls, conv: nn.Conv2d, size: int, nchw_in: bool, nchw_out: bool) -> "_Dense":
-        """A conv on a ``size x size`` map as a dense matrix: the conv of each basis vector (exact), for inputs and
-        outputs in NCHW or (position, channel) order."""
-        n = conv.in_channels * size * size
-        basis = torch.eye(n, dtype=conv.weight.dtype, device=conv.weight.device)
-        if nchw_in:
-            basis = basis.view(n, conv.in_channels, size, size)
-        else:
-            basis = basis.view(n, size, size, conv.in_channels).permute(0, 3, 1, 2)
-        cols = F.conv2d(basis, conv.weight.detach(), None, conv.stride, conv.padding)
-        positions = cols.shape[2] * cols.shape[3]
-        weight_t = cols.flatten(1) if nchw_out else _positions_first(cols).flatten(1)
+        """A padded 3x3 conv on a ``size x size`` map as one dense matrix (exact: each entry is one weight or 0),
+        for inputs and outputs in NCHW or (position, channel) order: the sum over taps of a 0/1 matrix that says
+        which input position each output position reads through that tap, times the tap's weights."""
+        s, w = size * size, conv.weight.detach()
+        k = w.shape[2] * w.shape[3]
+        # taps[t, i, o] = 1 where output position o reads input position i through tap t: the taps' conv of
+        # every one-hot input map.
+        one_hot = torch.eye(s, dtype=w.dtype, device=w.device).view(s, 1, size, size)
+        taps = F.conv2d(one_hot, torch.eye(k, dtype=w.dtype, device=w.device).view(k, 1, *w.shape[2:]), None, 1,
+                        conv.padding).view(s, k, s).transpose(0, 1)
+        dense = torch.einsum("tio,dct->icod", taps, w.flatten(2))  # (S_in, C_in, S_out, C_out)
+        dense = dense.permute(*((1, 0) if nchw_in else (0, 1)), *((3, 2) if nchw_out else (2, 3)))
         bias = conv.bias.detach()
-        bias = bias.repeat_interleave(positions) if nchw_out else bias.repeat(positions)
-        return cls(weight_t, bias, conv.out_channels)
+        bias = bias.repeat_interleave(s) if nchw_out else bias.repeat(s)
+        return cls(dense.reshape(s * conv.in_channels, -1), bias, conv.out_channels)
 
     def __call__(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         b = x.shape[0]
@@ -509,17 +512,15 @@ class _ResBlockStep:
         self.layer1 = _spatial(block.in_layers[2], in_channels, size)
         self.norm2 = _GroupNormAct(block.out_layers[0], positions, silu=True)
         self.layer2 = _spatial(block.out_layers[3], self.layer1.out_channels, size)
+        dense = isinstance(self.layer1, _Dense)
         # The time projection is added right after layer1: into its bias, one row per step.
         proj = F.linear(emb, block.emb_proj.weight, block.emb_proj.bias)
-        if isinstance(self.layer1, _Dense):
-            proj = proj.repeat(1, positions)
-        self.bias1 = proj + self.layer1.bias
+        self.bias1 = list((proj.repeat(1, positions) if dense else proj).add_(self.layer1.bias).unbind(0))
         self.skip_weight_t = None
         if not isinstance(block.skip, nn.Identity):  # accumulated into the output layer's result, biases summed
             self.skip_weight_t = block.skip.weight.detach().t().contiguous()
             skip_bias = block.skip.bias.detach()
-            self.layer2.bias = self.layer2.bias + (skip_bias.repeat(positions) if isinstance(self.layer2, _Dense)
-                                                   else skip_bias)
+            self.layer2.bias = self.layer2.bias + (skip_bias.repeat(positions) if dense else skip_bias)
 
     def __call__(self, x: torch.Tensor, step: int) -> torch.Tensor:
         out = self.layer2(self.norm2(self.layer1(self.norm1(x), self.bias1[step])))
@@ -607,8 +608,9 @@ class SamplingUNet:
     """A :class:`ConditionalUNet` evaluated for one sampling run: one batch of conditions and a known set of
     steps, with everything that does not change across steps precomputed (see the notes above).
 
-    ``sampler(x, t)`` equals ``unet(x, torch.tensor([t]), cond)`` to float rounding, several times faster on
-    CPU. It reads the network's parameters when built, so build a new one after changing them.
+    ``net(x, t)`` equals ``unet(x, torch.tensor([t]), cond)`` to float rounding, and on CPU takes about 0.6 of its
+    time. It copies what it needs of the network's parameters when built (nothing is cached on the module, and
+    the state dict is untouched), so build a new one after changing them.
 
     Args:
         unet: The network, in eval mode (or without active dropout).
@@ -619,7 +621,7 @@ class SamplingUNet:
     def __init__(self, unet: ConditionalUNet, cond: Condition, timesteps: Sequence[int]) -> None:
         if _dropout_active(unet):
             raise ValueError("the sampling path has no dropout: put the network in eval mode")
-        p = unet.conv_in.weight if isinstance(unet.conv_in, nn.Conv2d) else unet.conv_in.linear.weight
+        p = next(unet.parameters())
         self.batch_size = cond.batch_size
         self.steps = {int(t): i for i, t in enumerate(timesteps)}
         size, ch = unet.sample_size, unet.in_channels
@@ -674,7 +676,9 @@ class SamplingUNet:
         """``(B, C, H, W)`` latents at ``timestep`` (one of the steps given at construction) -> model output."""
         if tuple(x.shape) != (self.batch_size, *self.in_shape):
             raise ValueError(f"expected latents {(self.batch_size, *self.in_shape)}, got {tuple(x.shape)}")
-        step = self.steps[timestep]
+        step = self.steps.get(timestep)
+        if step is None:
+            raise ValueError(f"timestep {timestep} is not one of the {len(self.steps)} this network was built for")
         h = self.conv_in(x)
         skips = []
         for blocks, down in self.down:
@@ -819,7 +823,9 @@ class LatentDiffusion(nn.Module):
             return out_null + guidance_scale * (out_cond - out_null)
 
         noise = _randn(torch.empty(b, *latent_shape, device=device), generator)
-        return sample_loop(sampler, denoise, noise, num_steps, generator)
+        with torch.inference_mode():  # a little less bookkeeping per op than no_grad
+            latents = sample_loop(sampler, denoise, noise, num_steps, generator)
+        return latents.clone()  # a normal tensor: callers may modify it in place or use it in autograd
 
 
 def _rand(n: int, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
