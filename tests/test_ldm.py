@@ -115,7 +115,7 @@ def test_sampling_unet_computes_the_module_forward(config, num_tokens):
     mask[:2, 1:] = False  # padded rows (text conditions of different lengths)
     cond = Condition(torch.randn(b, num_tokens, d_cond, generator=g), mask)
     x = torch.randn(b, unet.in_channels, unet.sample_size, unet.sample_size, generator=g)
-    fast = SamplingUNet(unet, cond, [594, 300, 0])
+    fast = SamplingUNet(unet, cond, [594, 300, 300, 0])  # a repeated step is one entry
     with torch.no_grad():
         for t in (594, 300, 0):
             expected = unet(x, torch.tensor([t]), cond)

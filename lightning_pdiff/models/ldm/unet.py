@@ -623,7 +623,7 @@ class SamplingUNet:
             raise ValueError("the sampling path has no dropout: put the network in eval mode")
         p = next(unet.parameters())
         self.batch_size = cond.batch_size
-        self.steps = {int(t): i for i, t in enumerate(timesteps)}
+        self.steps = {t: i for i, t in enumerate(dict.fromkeys(int(t) for t in timesteps))}  # step -> table row
         size, ch = unet.sample_size, unet.in_channels
         self.in_shape = (ch, size, size)
         with torch.no_grad():
