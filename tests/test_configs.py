@@ -34,7 +34,9 @@ def test_the_shipped_tree_is_complete():
     envs = {"ant", "halfcheetah", "hopper", "humanoid", "walker2d"}
     names = {p.relative_to(CONF).as_posix() for p in MODEL_CONFIGS}
     assert names == {f"{e}/{k}.yaml" for e in envs for k in ("vae", "ldm", "ldm_text")} | {
-        "quickstart/vae.yaml", "quickstart/ldm.yaml"
+        "quickstart/vae.yaml", "quickstart/ldm.yaml",
+        # the CPU-hour runs of the README's fidelity table
+        "walker2d/vae_cpu.yaml", "walker2d/ldm_cpu.yaml", "walker2d/ldm_cpu_cond_emb.yaml",
     }
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
 

@@ -104,6 +104,9 @@ def _randomised(unet: ConditionalUNet, seed: int = 0) -> ConditionalUNet:
         # a 2x2 latent with 3 channels: dense input and output layers, two transformer blocks
         dict(sample_size=2, in_channels=3, model_channels=16, channel_mult=(1, 2), norm_groups=4, d_cond=16,
              transformer_depth=2),
+        # the condition in the time embedding: a per-row embedding at every step
+        dict(condition_embedding=True),
+        dict(TINY_UNET, condition_embedding=True),
     ],
 )
 @pytest.mark.parametrize("num_tokens", [1, 3])
@@ -127,6 +130,21 @@ def test_sampling_unet_computes_the_module_forward(config, num_tokens):
         fast(x, 6)
     with pytest.raises(ValueError, match="eval mode"):
         SamplingUNet(ConditionalUNet(**config, dropout=0.1).train(), cond, [0])
+
+
+def test_condition_embedding_carries_the_condition_to_every_resblock():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 4, 4, 4, generator=g)
+    conds = [Condition(torch.randn(4, 1, 16, generator=g), torch.ones(4, 1, dtype=torch.bool)) for _ in range(2)]
+    for flag in (False, True):
+        unet = _randomised(ConditionalUNet(**TINY_UNET, condition_embedding=flag))
+        with torch.no_grad():
+            unet.mid_attn.blocks[0].cross_attn.to_out.weight.zero_()  # cut the cross-attention path
+            unet.mid_attn.blocks[0].cross_attn.to_out.bias.zero_()
+            a, b = (unet(x, torch.tensor([100]), c) for c in conds)
+        # The paper's UNet sees the condition only through cross-attention; the option adds a second path.
+        assert torch.equal(a, b) != flag
+    assert "cond_embed.weight" not in ConditionalUNet(**TINY_UNET).state_dict()
 
 
 def test_a_state_dict_saved_before_loads_and_samples_the_same(tmp_path):

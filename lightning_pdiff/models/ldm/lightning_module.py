@@ -62,6 +62,8 @@ class LatentDiffusionModule(L.LightningModule):
         norm_groups: GroupNorm groups of the UNet.
         transformer_depth: Transformer blocks in the UNet middle (paper: 1).
         dropout: Dropout in the UNet ResBlocks.
+        condition_embedding: Add the condition to the UNet's time embedding too (see
+            :class:`~lightning_pdiff.models.ldm.unet.ConditionalUNet`); False is the paper's UNet.
         measure_hidden: Hidden width of the measure encoder (paper: 256).
         num_train_steps: Diffusion steps ``T`` (paper: 600).
         beta_schedule: ``"cosine"`` (paper) or ``"linear"``.
@@ -99,6 +101,7 @@ class LatentDiffusionModule(L.LightningModule):
         norm_groups: int = 32,
         transformer_depth: int = 1,
         dropout: float = 0.0,
+        condition_embedding: bool = False,
         measure_hidden: int = 256,
         num_train_steps: int = 600,
         beta_schedule: BetaSchedule = "cosine",
@@ -163,6 +166,7 @@ class LatentDiffusionModule(L.LightningModule):
             norm_groups=norm_groups,
             transformer_depth=transformer_depth,
             dropout=dropout,
+            condition_embedding=condition_embedding,
         )
         schedule = DDPMScheduler(num_train_steps, beta_schedule, beta_start, beta_end, prediction_type)
         self.diffusion = LatentDiffusion(unet, conditioner, schedule, cond_dropout)

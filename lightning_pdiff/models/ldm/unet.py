@@ -229,6 +229,12 @@ def _upsample(in_channels: int, out_channels: int, size: int) -> nn.Module:
     return nn.ConvTranspose2d(in_channels, out_channels, 2, stride=2)
 
 
+def pooled_condition(cond: Condition) -> torch.Tensor:
+    """``(B, d_cond)``: the mean of each row's unmasked condition tokens."""
+    weights = cond.mask.to(cond.tokens.dtype).unsqueeze(-1)
+    return (cond.tokens * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+
+
 class ConditionalUNet(nn.Module):
     """Noise-prediction UNet on latents, conditioned on a time step and a sequence of condition tokens.
 
@@ -246,6 +252,10 @@ class ConditionalUNet(nn.Module):
         norm_groups: GroupNorm groups; must divide every width, including the skip concatenations.
         transformer_depth: Transformer blocks in the middle (paper: 1).
         dropout: Dropout inside the ResBlocks.
+        condition_embedding: Also add a projection of the condition (its tokens' masked mean) to the time
+            embedding, so every ResBlock sees it, as class-conditional diffusion UNets do. The paper's UNet
+            (False) sees the condition only through the middle transformer's cross-attention; on the shipped
+            walker2d archive that learned the measure -> policy map about 2.5 times more slowly (see README).
     """
 
     def __init__(
@@ -260,6 +270,7 @@ class ConditionalUNet(nn.Module):
         norm_groups: int = 32,
         transformer_depth: int = 1,
         dropout: float = 0.0,
+        condition_embedding: bool = False,
     ) -> None:
         super().__init__()
         if not channel_mult or min(channel_mult) < 1 or num_res_blocks < 1 or model_channels < 1:
@@ -275,6 +286,7 @@ class ConditionalUNet(nn.Module):
         self.model_channels = model_channels
         emb_dim = 4 * model_channels
         self.time_embed = nn.Sequential(nn.Linear(model_channels, emb_dim), nn.SiLU(), nn.Linear(emb_dim, emb_dim))
+        self.cond_embed = nn.Linear(d_cond, emb_dim) if condition_embedding else None
         widths = [model_channels * m for m in channel_mult]
         sizes = [sample_size // 2**i for i in range(len(widths))]
         self.conv_in = _map_layer(in_channels, model_channels, sample_size)
@@ -333,8 +345,11 @@ class ConditionalUNet(nn.Module):
                 f"expected latents (B, {self.in_channels}, {self.sample_size}, {self.sample_size}), "
                 f"got {tuple(x.shape)}"
             )
+        emb = self.time_embed(timestep_embedding(timesteps, self.model_channels).to(x.dtype))
+        if self.cond_embed is not None:
+            emb = emb + self.cond_embed(pooled_condition(cond))
         # SiLU once here rather than in every block's projection of the same embedding.
-        emb = F.silu(self.time_embed(timestep_embedding(timesteps, self.model_channels).to(x.dtype)))
+        emb = F.silu(emb)
         h = self.conv_in(x)
         skips = []
         for blocks, down in zip(self.down_blocks, self.downsamples):
@@ -504,26 +519,38 @@ def _resampler(layer: nn.Module, in_channels: int, size: int, up: bool) -> Calla
 
 
 class _ResBlockStep:
-    """A ResBlock on ``(B, S, C)`` activations, its time projection precomputed for every sampling step."""
+    """A ResBlock on ``(B, S, C)`` activations, its time projection precomputed for every sampling step.
 
-    def __init__(self, block: ResBlock, in_channels: int, size: int, emb: torch.Tensor) -> None:
+    ``emb`` is the ``(steps, E)`` SiLU-activated embedding shared by the batch, or ``None`` when every row has its
+    own (a network with ``condition_embedding``): then each call gets that step's ``(B, E)`` embedding and the
+    projection is one small matmul per call.
+    """
+
+    def __init__(self, block: ResBlock, in_channels: int, size: int, emb: torch.Tensor | None) -> None:
         positions = size * size
         self.norm1 = _GroupNormAct(block.in_layers[0], positions, silu=True)
         self.layer1 = _spatial(block.in_layers[2], in_channels, size)
         self.norm2 = _GroupNormAct(block.out_layers[0], positions, silu=True)
         self.layer2 = _spatial(block.out_layers[3], self.layer1.out_channels, size)
         dense = isinstance(self.layer1, _Dense)
-        # The time projection is added right after layer1: into its bias, one row per step.
-        proj = F.linear(emb, block.emb_proj.weight, block.emb_proj.bias)
-        self.bias1 = list((proj.repeat(1, positions) if dense else proj).add_(self.layer1.bias).unbind(0))
+        self.bias1: list[torch.Tensor] | None = None
+        self.emb_proj = _Linear.of(block.emb_proj)
+        if emb is not None:
+            # The time projection is added right after layer1: into its bias, one row per step.
+            proj = F.linear(emb, block.emb_proj.weight, block.emb_proj.bias)
+            self.bias1 = list((proj.repeat(1, positions) if dense else proj).add_(self.layer1.bias).unbind(0))
         self.skip_weight_t = None
         if not isinstance(block.skip, nn.Identity):  # accumulated into the output layer's result, biases summed
             self.skip_weight_t = block.skip.weight.detach().t().contiguous()
             skip_bias = block.skip.bias.detach()
             self.layer2.bias = self.layer2.bias + (skip_bias.repeat(positions) if dense else skip_bias)
 
-    def __call__(self, x: torch.Tensor, step: int) -> torch.Tensor:
-        out = self.layer2(self.norm2(self.layer1(self.norm1(x), self.bias1[step])))
+    def __call__(self, x: torch.Tensor, step: int, emb: torch.Tensor | None = None) -> torch.Tensor:
+        if self.bias1 is not None:
+            h = self.layer1(self.norm1(x), self.bias1[step])
+        else:  # per-row embeddings: add each row's projection to every position
+            h = self.layer1(self.norm1(x)).add_(self.emb_proj(emb).unsqueeze(1))
+        out = self.layer2(self.norm2(h))
         if self.skip_weight_t is None:
             return out.add_(x)
         out.view(-1, out.shape[2]).addmm_(x.reshape(-1, x.shape[2]), self.skip_weight_t)
@@ -628,7 +655,11 @@ class SamplingUNet:
         self.in_shape = (ch, size, size)
         with torch.no_grad():
             t = torch.tensor(list(self.steps), device=p.device)
-            emb = F.silu(unet.time_embed(timestep_embedding(t, unet.model_channels).to(p.dtype)))
+            time = unet.time_embed(timestep_embedding(t, unet.model_channels).to(p.dtype))
+            # With condition_embedding every row has its own embedding: SiLU(time[step] + cond), formed per call.
+            self.cond_emb = None if unet.cond_embed is None else unet.cond_embed(pooled_condition(cond))
+            self.time_emb = time
+            emb = F.silu(time) if self.cond_emb is None else None
             self.conv_in = self._input_layer(unet.conv_in, size)
             self.down: list[tuple[list[_ResBlockStep], Callable[[torch.Tensor], torch.Tensor]]] = []
             for blocks, down in zip(unet.down_blocks, unet.downsamples):
@@ -679,17 +710,18 @@ class SamplingUNet:
         step = self.steps.get(timestep)
         if step is None:
             raise ValueError(f"timestep {timestep} is not one of the {len(self.steps)} this network was built for")
+        emb = None if self.cond_emb is None else F.silu(self.time_emb[step] + self.cond_emb)
         h = self.conv_in(x)
         skips = []
         for blocks, down in self.down:
             for block in blocks:
-                h = block(h, step)
+                h = block(h, step, emb)
                 skips.append(h)
             h = down(h)
-        h = self.mid_out(self.mid_attn(self.mid_in(h, step)), step)
+        h = self.mid_out(self.mid_attn(self.mid_in(h, step, emb)), step, emb)
         for blocks, up in self.up:
             for block in blocks:
-                h = block(torch.cat([h, skips.pop()], dim=2), step)
+                h = block(torch.cat([h, skips.pop()], dim=2), step, emb)
             h = up(h)
         return self.out_layer(self.out_norm(h)).view(x.shape)
 

@@ -1,0 +1,49 @@
+# The walker2d VAE sized for a 2-core CPU (about 15 minutes), used for the README's fidelity table:
+#   pdiff fit --config conf/walker2d/vae_cpu.yaml
+# Departs from conf/walker2d/vae.yaml (the paper's settings) where a short CPU run needs it: Adam 1e-3 instead
+# of 1e-4 and per-parameter archive normalisation on (both make the few thousand steps count), 3% of the elites
+# held out instead of 10% (the archive is small and reconstruction asks for every elite), rollouts of the
+# 50-region CVT subset with 10 episodes every 50 epochs instead of 50 episodes every 10.
+seed_everything: 0
+model:
+  class_path: lightning_pdiff.models.vae.VAEModule
+  init_args:
+    latent_shape: [4, 4, 4]
+    ghn_hidden: 16
+    normalize: true
+    kl_coef: 1.0e-06
+    functional_weight: 0.0
+    lr: 1.0e-03
+data:
+  class_path: lightning_pdiff.data.PolicyDataModule
+  init_args:
+    archive_path: data/walker2d_me_25x25.safetensors
+    batch_size: 32
+    val_fraction: 0.03
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 400
+  gradient_clip_val: 1.0
+  log_every_n_steps: 10
+  default_root_dir: runs/walker2d_cpu/vae
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs/walker2d_cpu
+      name: vae
+  callbacks:
+    - class_path: callbacks.RolloutEvaluation
+      init_args:
+        every_n_epochs: 50
+        n_regions: 50
+        num_episodes: 10
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: runs/walker2d_cpu/vae/checkpoints
+        monitor: rollout/reward_ratio
+        mode: max
+        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
+        save_last: true
+        auto_insert_metric_name: false
+        filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"
