@@ -41,6 +41,17 @@ def test_the_shipped_tree_is_complete():
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
 
 
+@pytest.mark.parametrize("path", MODEL_CONFIGS, ids=lambda p: p.relative_to(CONF).as_posix())
+def test_last_ckpt_is_the_latest_epoch_not_the_best(path):
+    # Lightning 2.6 writes a callback's last.ckpt only when that callback saves a checkpoint; a monitored one saves
+    # only on improvement, so its last.ckpt would be its best epoch and `--ckpt_path last` would resume from there.
+    callbacks = yaml.safe_load(path.read_text())["trainer"]["callbacks"]
+    checkpoints = [c["init_args"] for c in callbacks if c["class_path"].endswith("ModelCheckpoint")]
+    writers = [c for c in checkpoints if c.get("save_last")]
+    assert len(writers) == 1 and writers[0].get("monitor") is None
+    assert writers[0].get("save_top_k", 1) != 0
+
+
 @pytest.mark.parametrize("preset", [None, *PRESETS], ids=lambda p: "alone" if p is None else p.stem)
 @pytest.mark.parametrize("config", MODEL_CONFIGS, ids=lambda p: p.relative_to(CONF).as_posix())
 def test_config_parses_without_instantiating(config: Path, preset: Path | None, tmp_path, monkeypatch):
@@ -56,10 +67,11 @@ def test_config_parses_without_instantiating(config: Path, preset: Path | None, 
     if preset is not None:
         for key, value in yaml.safe_load(preset.read_text())["trainer"].items():
             assert cfg["trainer"][key] == value, f"{preset.name} did not set trainer.{key}"
-    callbacks = {c["class_path"].rsplit(".", 1)[-1]: c["init_args"] for c in cfg["trainer"]["callbacks"]}
-    # The checkpoint follows the rollout cadence, since it monitors a rollout metric.
-    assert callbacks["ModelCheckpoint"]["every_n_epochs"] == callbacks["RolloutEvaluation"]["every_n_epochs"]
-    assert callbacks["ModelCheckpoint"]["monitor"].startswith("rollout/")
+    rollout = next(c["init_args"] for c in cfg["trainer"]["callbacks"] if c["class_path"].endswith("Evaluation"))
+    checkpoints = [c["init_args"] for c in cfg["trainer"]["callbacks"] if c["class_path"].endswith("ModelCheckpoint")]
+    # The checkpoints follow the rollout cadence: one monitors a rollout metric (the best epoch), one keeps the latest.
+    assert [c["every_n_epochs"] for c in checkpoints] == [rollout["every_n_epochs"]] * 2
+    assert checkpoints[0]["monitor"].startswith("rollout/") and checkpoints[1]["monitor"] is None
     if "ldm" in config.stem:
         vae = cfg["model"]["init_args"]["vae_checkpoint"]
         assert vae.endswith("last.ckpt") and not Path(vae).exists()

@@ -43,6 +43,14 @@ trainer:
         monitor: rollout/reward_ratio
         mode: max
         every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_last: true
+        save_last: false      # last.ckpt comes from the checkpoint below
         auto_insert_metric_name: false
         filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:              # the latest epoch, also as last.ckpt (resume: --ckpt_path last)
+        dirpath: runs/humanoid/vae/checkpoints
+        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
+        save_top_k: 1         # no monitor: keeps the most recent
+        save_last: true
+        auto_insert_metric_name: false
+        filename: "latest-epoch{epoch:04d}"

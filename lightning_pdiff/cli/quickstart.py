@@ -33,6 +33,15 @@ def _rollout_metrics(cli: Any) -> dict[str, float]:
     return {}
 
 
+def last_checkpoint(trainer: Any) -> str:
+    """The ``last.ckpt`` a fit wrote: the configs keep it in a ModelCheckpoint of its own (Lightning writes
+    ``last.ckpt`` only when that callback saves, so a monitored callback's would be its best epoch)."""
+    paths = [cb.last_model_path for cb in trainer.checkpoint_callbacks if cb.last_model_path]
+    if not paths:
+        raise RuntimeError("the fit wrote no last.ckpt: give one ModelCheckpoint save_last: true")
+    return paths[-1]
+
+
 def cmd_quickstart(args: argparse.Namespace) -> int:
     import torch
 
@@ -42,9 +51,9 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     extra = [f"--data.init_args.archive_path={args.archive}"] if args.archive else []
     vae = _fit(args.vae_config, extra)
-    vae_ckpt = vae.trainer.checkpoint_callback.last_model_path
+    vae_ckpt = last_checkpoint(vae.trainer)
     ldm = _fit(args.ldm_config, [*extra, f"--model.init_args.vae_checkpoint={vae_ckpt}"])
-    ldm_ckpt = ldm.trainer.checkpoint_callback.last_model_path
+    ldm_ckpt = last_checkpoint(ldm.trainer)
     summary = {
         "vae": {"checkpoint": vae_ckpt, "log_dir": vae.trainer.logger.log_dir, **_rollout_metrics(vae)},
         "ldm": {"checkpoint": ldm_ckpt, "log_dir": ldm.trainer.logger.log_dir, **_rollout_metrics(ldm)},
