@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from lightning_pdiff.archive.spec import PolicySpec, normalize_obs
-from lightning_pdiff.evaluation.evaluator import EvalResult, Evaluator, _to_jax, choose_chunk, reset_keys
+from lightning_pdiff.evaluation.evaluator import EvalResult, Evaluator, to_jax, choose_chunk, reset_keys
 
 ENV, B, E, T = "walker2d", 4, 2, 100
 
@@ -170,7 +170,7 @@ def test_torch_and_numpy_inputs_agree(evaluator: Evaluator, policies: tuple, res
     np.testing.assert_array_equal(as_double.episode_returns, result.episode_returns)
     # A contiguous float32 tensor is read in place through DLPack (torch's CPU allocations are 64-byte aligned).
     params = policies[0]
-    assert _to_jax(params, "params", tuple(params.shape)).unsafe_buffer_pointer() == params.data_ptr()
+    assert to_jax(params, "params", tuple(params.shape)).unsafe_buffer_pointer() == params.data_ptr()
 
 
 def test_chunked_and_padded_batches(spec: PolicySpec, evaluator: Evaluator, chunked_stochastic: Evaluator,

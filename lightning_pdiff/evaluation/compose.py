@@ -35,12 +35,13 @@ from matplotlib.figure import Figure
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec
 from lightning_pdiff.evaluation.evaluator import (
     ArrayLike,
-    _get_env,
-    _mlp_layers,
-    _seeds,
-    _to_jax,
+    env_for_policies,
+    mlp_layers,
+    policy_seeds,
     reset_keys,
     setup_compilation_cache,
+    shared_env,
+    to_jax,
 )
 from lightning_pdiff.evaluation.metrics import mean_error_in_measure
 from lightning_pdiff.models.protocols import PolicyGenerator
@@ -81,14 +82,14 @@ def _build_composed_rollout(key: _ComposeKey) -> Callable[..., Any]:
     k)`` steps with each foot down), ``length`` (alive steps) and ``nonfinite_steps`` (steps with a NaN/Inf
     action, reward or observation).
     """
-    env = _get_env(key.env, key.backend, False)
+    env = shared_env(key.env, key.backend, False)
     act_fn = jnp.tanh if key.spec.activation == "tanh" else jax.nn.relu
     zero_sums = dict(ret=jnp.zeros(()), contacts=jnp.zeros((env.measure_dim,)), length=jnp.zeros((), jnp.int32),
                      nonfinite_steps=jnp.zeros((), jnp.int32))
 
     def segment(carry: tuple[Any, jax.Array], policy: tuple[jax.Array, jax.Array, jax.Array]):
         flat, mean, var = policy
-        _, layers = _mlp_layers(key.spec, flat)
+        _, layers = mlp_layers(key.spec, flat)
         inv_std = 1.0 / jnp.sqrt(var + OBS_NORM_EPS)
 
         def step(c: tuple[Any, jax.Array, dict[str, jax.Array]], _: None):
@@ -204,12 +205,7 @@ class CompositionEvaluator:
                 f"num_envs, segments and segment_length must be positive, got {num_envs}, {segments}, "
                 f"{segment_length}"
             )
-        self.env = _get_env(env, backend, False)
-        if (spec.obs_dim, spec.action_dim) != (self.env.obs_dim, self.env.action_dim):
-            raise ValueError(
-                f"{spec.describe()} does not fit {env} ({backend}): the env has obs={self.env.obs_dim}, "
-                f"act={self.env.action_dim}"
-            )
+        self.env = env_for_policies(env, backend, spec)
         self.spec = spec
         self.num_envs, self.segments, self.segment_length = int(num_envs), int(segments), int(segment_length)
         self._key = _ComposeKey(env, backend, self.num_envs, self.segments, self.segment_length, spec)
@@ -240,10 +236,10 @@ class CompositionEvaluator:
         """
         b, s, o = self.num_envs, self.segments, self.spec.obs_dim
         args = (
-            _to_jax(params, "params", (b, s, self.spec.num_params)),
-            _to_jax(obs_mean, "obs_mean", (b, s, o)),
-            _to_jax(obs_var, "obs_var", (b, s, o)),
-            jnp.asarray(_seeds(seed, b)),
+            to_jax(params, "params", (b, s, self.spec.num_params)),
+            to_jax(obs_mean, "obs_mean", (b, s, o)),
+            to_jax(obs_var, "obs_var", (b, s, o)),
+            jnp.asarray(policy_seeds(seed, b)),
         )
         out = {name: np.asarray(v) for name, v in _compiled_composed_rollout(self._key)(*args).items()}
         return _summarise(out, self.segment_length)

@@ -150,11 +150,26 @@ class EvalResult:
         return len(self.objectives)
 
 
-def _get_env(name: str, backend: str, allow_contactless: bool) -> LocomotionEnv:
+def shared_env(name: str, backend: str, allow_contactless: bool = False) -> LocomotionEnv:
+    """The process's one :class:`LocomotionEnv` per (name, backend) (rollouts compiled for it are cached)."""
     key = (name, backend, allow_contactless)
     if key not in _ENVS:
         _ENVS[key] = make_env(name, backend, allow_contactless=allow_contactless)
     return _ENVS[key]
+
+
+def env_for_policies(name: str, backend: str, spec: PolicySpec, allow_contactless: bool = False) -> LocomotionEnv:
+    """:func:`shared_env`, checked to fit ``spec``'s observation and action sizes.
+
+    Raises:
+        ValueError: the policies do not fit the env.
+    """
+    env = shared_env(name, backend, allow_contactless)
+    if (spec.obs_dim, spec.action_dim) != (env.obs_dim, env.action_dim):
+        raise ValueError(
+            f"{spec.describe()} does not fit {name} ({backend}): the env has obs={env.obs_dim}, act={env.action_dim}"
+        )
+    return env
 
 
 def reset_keys(seed: int | jax.Array, num_episodes: int) -> tuple[jax.Array, jax.Array]:
@@ -173,7 +188,7 @@ def reset_keys(seed: int | jax.Array, num_episodes: int) -> tuple[jax.Array, jax
     return both[:, 0], both[:, 1]
 
 
-def _mlp_layers(spec: PolicySpec, flat: jax.Array) -> tuple[jax.Array | None, list[tuple[jax.Array, jax.Array]]]:
+def mlp_layers(spec: PolicySpec, flat: jax.Array) -> tuple[jax.Array | None, list[tuple[jax.Array, jax.Array]]]:
     """Split one flat vector into ``actor_logstd`` and ``(W^T [in, out], b)`` per layer (static slices)."""
     logstd = None
     layers: list[tuple[jax.Array, jax.Array]] = []
@@ -196,7 +211,7 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
     k = env.measure_dim
 
     def one_policy(flat: jax.Array, mean: jax.Array, var: jax.Array, seed: jax.Array) -> dict[str, jax.Array]:
-        logstd, layers = _mlp_layers(spec, flat)
+        logstd, layers = mlp_layers(spec, flat)
         inv_std = 1.0 / jnp.sqrt(var + OBS_NORM_EPS)
         std = None if logstd is None or deterministic else jnp.exp(logstd)
         episode_reset_keys, episode_noise_keys = reset_keys(seed, num_episodes)
@@ -263,7 +278,7 @@ def _compiled_rollout(key: _RolloutKey) -> Callable[..., Any]:
     fn = _COMPILED.get(key)
     if fn is None:
         setup_compilation_cache()
-        env = _get_env(key.env, key.backend, key.allow_contactless)
+        env = shared_env(key.env, key.backend, key.allow_contactless)
         rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic)
         b, o = key.chunk, key.spec.obs_dim
         shapes = (
@@ -278,7 +293,7 @@ def _compiled_rollout(key: _RolloutKey) -> Callable[..., Any]:
     return fn
 
 
-def _to_jax(x: ArrayLike, name: str, shape: tuple[int, ...]) -> jax.Array:
+def to_jax(x: ArrayLike, name: str, shape: tuple[int, ...]) -> jax.Array:
     """A float32 jax array, zero-copy from a contiguous float32 torch tensor (copies otherwise)."""
     if isinstance(x, torch.Tensor):
         t = x.detach()
@@ -297,7 +312,8 @@ def _to_jax(x: ArrayLike, name: str, shape: tuple[int, ...]) -> jax.Array:
     return arr
 
 
-def _seeds(seed: int | np.ndarray, batch: int) -> np.ndarray:
+def policy_seeds(seed: int | np.ndarray, batch: int) -> np.ndarray:
+    """``(batch,)`` uint32 seeds from one int (shared by every policy) or per-policy integers in ``[0, 2**32)``."""
     s = np.asarray(seed)
     if s.ndim == 0:
         s = np.full(batch, int(s), dtype=np.int64)
@@ -362,12 +378,7 @@ class Evaluator:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
         if not spec.has_logstd and not deterministic:
             raise ValueError("stochastic evaluation needs policies with actor_logstd")
-        self.env = _get_env(env, backend, allow_contactless)
-        if (spec.obs_dim, spec.action_dim) != (self.env.obs_dim, self.env.action_dim):
-            raise ValueError(
-                f"{spec.describe()} does not fit {env} ({backend}): the env has obs={self.env.obs_dim}, "
-                f"act={self.env.action_dim}"
-            )
+        self.env = env_for_policies(env, backend, spec, allow_contactless)
         self.spec = spec
         self.num_episodes = int(num_episodes)
         self.episode_length = int(episode_length)
@@ -413,10 +424,10 @@ class Evaluator:
         """
         b = int(params.shape[0])
         o = self.spec.obs_dim
-        flat = _to_jax(params, "params", (b, self.spec.num_params))
-        mean = jnp.zeros((b, o)) if obs_mean is None else _to_jax(obs_mean, "obs_mean", (b, o))
-        var = jnp.ones((b, o)) if obs_var is None else _to_jax(obs_var, "obs_var", (b, o))
-        seeds = jnp.asarray(_seeds(seed, b))
+        flat = to_jax(params, "params", (b, self.spec.num_params))
+        mean = jnp.zeros((b, o)) if obs_mean is None else to_jax(obs_mean, "obs_mean", (b, o))
+        var = jnp.ones((b, o)) if obs_var is None else to_jax(obs_var, "obs_var", (b, o))
+        seeds = jnp.asarray(policy_seeds(seed, b))
         fn = _compiled_rollout(self._key)
 
         c = self.chunk_size
