@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import TINY_T5
 
 from lightning_pdiff.diffusion import DDPMScheduler
 from lightning_pdiff.models.ldm import (
@@ -15,17 +16,6 @@ from lightning_pdiff.models.ldm import (
     TextConditioner,
     TextEncoderUnavailableError,
 )
-
-TINY_T5 = dict(vocab_size=384, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny tensors: a second OpenMP thread only adds synchronisation on a shared 2-core machine.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_T5, TINY_UNET
 
 from lightning_pdiff.archive import PolicySpec, save_archive
 from lightning_pdiff.data import LatentDataModule, PolicyDataModule
@@ -26,19 +27,6 @@ from lightning_pdiff.models.ldm.unet import SamplingUNet
 from lightning_pdiff.models.protocols import GeneratedPolicies, PolicyGenerator
 from lightning_pdiff.models.vae import VAEModule
 from lightning_pdiff.testing.fixtures import make_archive
-
-TINY_T5 = dict(vocab_size=384, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=4)
-TINY_UNET = dict(model_channels=8, channel_mult=(1, 2), norm_groups=4, num_heads=2, d_cond=16)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny tensors: a second OpenMP thread only adds synchronisation, which on a shared 2-core machine makes
-    # training steps several times slower.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _trainer(max_steps: int) -> L.Trainer:

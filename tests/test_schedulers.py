@@ -10,16 +10,6 @@ import torch
 from lightning_pdiff.diffusion import DDIMScheduler, DDPMScheduler, NoiseSchedule, make_betas, sample_loop
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tensors here are tiny: a second OpenMP thread only adds synchronisation, which on a shared 2-core machine
-    # makes these loops 10x slower.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _cosine_alpha_bar(s: torch.Tensor, offset: float = 0.008) -> torch.Tensor:
     return torch.cos((s + offset) / (1 + offset) * math.pi / 2) ** 2
 
