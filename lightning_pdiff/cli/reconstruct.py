@@ -72,16 +72,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ---------------------------------------------------------------------------------------------- sources
 class GeneratorSource:
-    """Adapts a diffusion model to the reconstruction's ``rollout_policies`` with chosen sampling settings."""
+    """A diffusion model's ``rollout_policies`` with chosen sampling settings (the report calls it with a seed)."""
 
     def __init__(self, model: Any, guidance_scale: float | None, num_steps: int | None) -> None:
         self.model, self.guidance_scale, self.num_steps = model, guidance_scale, num_steps
 
     def rollout_policies(self, elites: Mapping[str, Any], seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        key = self.model.conditioner.batch_key
-        cond = {"measures": elites[key]} if key == "measures" else {"texts": list(elites[key])}
-        out = self.model.generate(**cond, guidance_scale=self.guidance_scale, num_steps=self.num_steps, seed=seed)
-        return out.params, out.obs_mean, out.obs_var
+        return self.model.rollout_policies(elites, seed, self.guidance_scale, self.num_steps)
 
 
 def model_compression(loaded: Any, archive: Any) -> dict[str, Any]:

@@ -409,22 +409,27 @@ class LatentDiffusionModule(L.LightningModule):
         return GeneratedPolicies(params, obs_mean, obs_var)
 
     def rollout_policies(
-        self, elites: Mapping[str, Any], seed: int
+        self,
+        elites: Mapping[str, Any],
+        seed: int,
+        guidance_scale: float | None = None,
+        num_steps: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One generated policy per elite, conditioned on its measures or its label (for the rollout callback).
+        """One generated policy per elite, conditioned on its measures or its label (for the rollout callback and
+        the reconstruction report).
 
         Args:
             elites: A batch in the DataModules' format (``measures``; ``label`` for text conditioning).
             seed: Sampling seed.
+            guidance_scale: As :meth:`generate` (default: the model's).
+            num_steps: As :meth:`generate` (default: the model's).
 
         Returns:
             ``(params (m, P), obs_mean (m, obs), obs_var (m, obs))`` in archive units.
         """
         conditions = elites[self.conditioner.batch_key]
-        if self.hparams.conditioning == "measures":
-            out = self.generate(measures=conditions, seed=seed)
-        else:
-            out = self.generate(texts=conditions, seed=seed)
+        kind = "measures" if self.hparams.conditioning == "measures" else "texts"
+        out = self.generate(**{kind: conditions}, guidance_scale=guidance_scale, num_steps=num_steps, seed=seed)
         return out.params, out.obs_mean, out.obs_var
 
 
