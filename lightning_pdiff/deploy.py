@@ -319,29 +319,15 @@ def _episode_function(name: str, backend: str, episode_length: int, spec: Policy
     import jax
     import jax.numpy as jnp
 
-    from lightning_pdiff.envs.locomotion import make_env
+    from lightning_pdiff.evaluation.evaluator import env_for_policies, mlp_mean_action
 
-    env = make_env(name, backend, episode_length)
-    if (spec.obs_dim, spec.action_dim) != (env.obs_dim, env.action_dim):
-        raise ValueError(
-            f"{spec.describe()} does not fit {name} ({backend}): the env has obs={env.obs_dim}, "
-            f"act={env.action_dim}"
-        )
-
-    hidden_act = jnp.tanh if spec.activation == "tanh" else jax.nn.relu
+    env = env_for_policies(name, backend, spec)  # the env never truncates: the scan below sets the length
 
     def episode(layers: Any, mean: Any, var: Any, key: Any) -> Any:
         inv_std = 1.0 / jnp.sqrt(var + OBS_NORM_EPS)
 
-        def act(obs: Any) -> Any:
-            h = (obs - mean) * inv_std
-            for i, (wt, b) in enumerate(layers):
-                h = h @ wt + b
-                h = hidden_act(h) if i < len(layers) - 1 else h
-            return h
-
         def step(state: Any, _: Any) -> Any:
-            nxt, _contacts = env.step(state, act(state.obs))
+            nxt, _contacts = env.step(state, mlp_mean_action(layers, spec.activation, (state.obs - mean) * inv_std))
             # The viewer reads only the link transforms `x`; keeping whole debug pipeline states (contacts
             # included) for every step would cost far more memory.
             return nxt, (nxt.pipeline_state.x, nxt.reward, nxt.done)

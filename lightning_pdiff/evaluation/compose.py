@@ -37,6 +37,7 @@ from lightning_pdiff.evaluation.evaluator import (
     ArrayLike,
     env_for_policies,
     mlp_layers,
+    mlp_mean_action,
     policy_seeds,
     reset_keys,
     setup_compilation_cache,
@@ -65,16 +66,6 @@ class _ComposeKey:
 _COMPILED: dict[_ComposeKey, Callable[..., Any]] = {}
 
 
-def _mlp_mean_action(layers: list[tuple[jax.Array, jax.Array]], act_fn: Callable[[jax.Array], jax.Array],
-                     h: jax.Array) -> jax.Array:
-    """The actor's mean action for a normalised observation ``h`` (no output nonlinearity)."""
-    for i, (wt, b) in enumerate(layers):
-        h = h @ wt + b
-        if i < len(layers) - 1:
-            h = act_fn(h)
-    return h
-
-
 def _build_composed_rollout(key: _ComposeKey) -> Callable[..., Any]:
     """The un-jitted rollout ``(params (B,S,P), mean (B,S,o), var (B,S,o), seeds (B,) uint32) -> dict``.
 
@@ -83,7 +74,6 @@ def _build_composed_rollout(key: _ComposeKey) -> Callable[..., Any]:
     action, reward or observation).
     """
     env = shared_env(key.env, key.backend, False)
-    act_fn = jnp.tanh if key.spec.activation == "tanh" else jax.nn.relu
     zero_sums = dict(ret=jnp.zeros(()), contacts=jnp.zeros((env.measure_dim,)), length=jnp.zeros((), jnp.int32),
                      nonfinite_steps=jnp.zeros((), jnp.int32))
 
@@ -94,7 +84,7 @@ def _build_composed_rollout(key: _ComposeKey) -> Callable[..., Any]:
 
         def step(c: tuple[Any, jax.Array, dict[str, jax.Array]], _: None):
             state, alive, sums = c
-            action = _mlp_mean_action(layers, act_fn, (state.obs - mean) * inv_std)
+            action = mlp_mean_action(layers, key.spec.activation, (state.obs - mean) * inv_std)
             nxt, contact = env.step(state, action)
             finite = jnp.all(jnp.isfinite(action)) & jnp.isfinite(nxt.reward) & jnp.all(jnp.isfinite(state.obs))
             values = dict(ret=nxt.reward, contacts=contact.astype(jnp.float32), length=jnp.ones((), jnp.int32),

@@ -204,10 +204,20 @@ def mlp_layers(spec: PolicySpec, flat: jax.Array) -> tuple[jax.Array | None, lis
     return logstd, layers
 
 
+def mlp_mean_action(layers: list[tuple[jax.Array, jax.Array]], activation: str, h: jax.Array) -> jax.Array:
+    """The actor's mean action for a normalised observation ``h``: ``layers`` from :func:`mlp_layers` (or any
+    ``(W^T, b)`` pairs), ``activation`` between them (``"tanh"`` or ``"relu"``), none after the last."""
+    act_fn = jnp.tanh if activation == "tanh" else jax.nn.relu
+    for i, (wt, b) in enumerate(layers):
+        h = h @ wt + b
+        if i < len(layers) - 1:
+            h = act_fn(h)
+    return h
+
+
 def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, episode_length: int,
                    deterministic: bool) -> Callable[..., Any]:
     """The un-jitted batched rollout ``(params (B,P), mean (B,o), var (B,o), seeds (B,) uint32) -> dict``."""
-    act_fn = jnp.tanh if spec.activation == "tanh" else jax.nn.relu
     k = env.measure_dim
 
     def one_policy(flat: jax.Array, mean: jax.Array, var: jax.Array, seed: jax.Array) -> dict[str, jax.Array]:
@@ -217,11 +227,7 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
         episode_reset_keys, episode_noise_keys = reset_keys(seed, num_episodes)
 
         def policy(obs: jax.Array, noise_key: jax.Array, t: jax.Array) -> jax.Array:
-            h = (obs - mean) * inv_std
-            for i, (wt, b) in enumerate(layers):
-                h = h @ wt + b
-                if i < len(layers) - 1:
-                    h = act_fn(h)
+            h = mlp_mean_action(layers, spec.activation, (obs - mean) * inv_std)
             if std is not None:
                 h = h + std * jax.random.normal(jax.random.fold_in(noise_key, t), h.shape)
             return h
