@@ -35,6 +35,48 @@ def test_measure_conditioner_makes_one_token_and_drops_to_the_null_condition():
         cond(torch.rand(4, 2))
 
 
+def test_fourier_features_are_fixed_saved_and_absent_from_the_raw_encoder():
+    a = MeasureConditioner(2, d_cond=8, hidden=16, fourier_features=6, fourier_scale=3.0)
+    assert a.features(torch.rand(5, 2)).shape == (5, 12)
+    assert a.frequencies.std().item() == pytest.approx(3.0, rel=0.7)
+    # A conditioner built with other weights but the same seed has the same frequencies (they are not learned).
+    torch.manual_seed(1)
+    b = MeasureConditioner(2, d_cond=8, hidden=16, fourier_features=6, fourier_scale=3.0)
+    assert torch.equal(a.frequencies, b.frequencies) and not torch.equal(a.net[0].weight, b.net[0].weight)
+    assert "frequencies" in a.state_dict()
+    # The raw encoder's checkpoints keep the keys they had before Fourier features existed.
+    assert "frequencies" not in MeasureConditioner(2, d_cond=8).state_dict()
+    with pytest.raises(ValueError, match="fourier_scale"):
+        MeasureConditioner(2, fourier_features=4, fourier_scale=0.0)
+
+
+def _fit_lookup(cond: MeasureConditioner, measures: torch.Tensor, targets: torch.Tensor, steps: int) -> float:
+    opt = torch.optim.Adam(cond.parameters(), 3e-3)
+    for _ in range(steps):
+        loss = (cond(measures).tokens[:, 0] - targets).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return (cond(measures).tokens[:, 0] - targets).square().mean().item()
+
+
+def test_fourier_features_learn_a_cell_by_cell_lookup_the_raw_encoder_cannot():
+    """What the features are for: unrelated targets in neighbouring cells of a 10 x 10 grid (an archive's map
+    from measures to latents)."""
+    g = torch.Generator().manual_seed(0)
+    cells = torch.stack(torch.meshgrid(torch.arange(10), torch.arange(10), indexing="ij"), -1).reshape(-1, 2)
+    measures = (cells + 0.5) / 10
+    targets = torch.randn(100, 8, generator=g)
+    torch.manual_seed(0)
+    raw = _fit_lookup(MeasureConditioner(2, d_cond=8, hidden=64), measures, targets, 400)
+    torch.manual_seed(0)
+    fourier = _fit_lookup(
+        MeasureConditioner(2, d_cond=8, hidden=64, fourier_features=32, fourier_scale=5.0), measures, targets, 400
+    )
+    assert fourier < 0.2 * raw and fourier < 0.15  # targets have variance 1
+
+
 def test_null_condition_pads_to_any_length_and_conditions_concatenate():
     cond = MeasureConditioner(2, d_cond=8)
     null = cond.null(3, num_tokens=5)

@@ -340,3 +340,22 @@ def test_text_conditioned_module_trains_its_encoder_with_its_own_learning_rate(l
     assert out.params.shape == (2, model.policy_spec.num_params)
     with pytest.raises(ValueError, match="conditioned on text"):
         model.generate(measures=torch.rand(2, 2))
+
+
+def test_fourier_measure_encoder_and_cosine_schedule_train_and_reload(ldm_data, tmp_path):
+    archive_path, vae_ckpt = ldm_data
+    model = LatentDiffusionModule(
+        str(vae_ckpt), measure_hidden=16, measure_fourier_features=8, num_train_steps=50,
+        lr_schedule="cosine", lr_final_fraction=0.1, **TINY_UNET,
+    )
+    trainer = _trainer(6)
+    trainer.fit(model, LatentDataModule(str(archive_path), batch_size=16))
+    # Six steps of six: the rate has come down to its final share.
+    assert trainer.optimizers[0].param_groups[0]["lr"] == pytest.approx(1e-4)
+    trainer.save_checkpoint(tmp_path / "ldm.ckpt")
+    loaded = LatentDiffusionModule.load_from_checkpoint(tmp_path / "ldm.ckpt", map_location="cpu")
+    assert torch.equal(loaded.conditioner.frequencies, model.conditioner.frequencies)
+    measures = torch.rand(3, 2, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(
+        loaded.generate(measures=measures, num_steps=5).params, model.generate(measures=measures, num_steps=5).params
+    )

@@ -319,3 +319,12 @@ def test_compression_ratio_by_hand():
     vae = PolicyVAE(TINY, encoder_channels=4)
     assert count_parameters(vae.decoder) + count_parameters(vae.encoder) == count_parameters(vae)
     assert math.isfinite(compression_ratio(count_parameters(vae.decoder), 64, TINY).ratio)
+
+
+def test_cosine_schedule_decays_the_rate_over_the_epochs(tmp_path):
+    path = save_archive(manifold_archive(32), tmp_path / "tiny.safetensors")
+    module = VAEModule.from_spec(TINY, lr_schedule="cosine", lr_warmup_steps=1, lr_final_fraction=0.2, **TINY_KW)
+    trainer = quiet_trainer(max_epochs=2, limit_val_batches=1, num_sanity_val_steps=0)
+    trainer.fit(module, PolicyDataModule(str(path), batch_size=8, val_fraction=0.25))  # 3 steps per epoch
+    assert trainer.global_step == 6
+    assert trainer.optimizers[0].param_groups[0]["lr"] == pytest.approx(0.2 * TINY_KW["lr"])

@@ -1,7 +1,8 @@
-# The walker2d VAE sized for a 2-core CPU (about 15 minutes), used for the README's fidelity table:
+# The walker2d VAE sized for a 2-core CPU (about 30 minutes), used for the README's fidelity table:
 #   pdiff fit --config conf/walker2d/vae_cpu.yaml
 # Departs from conf/walker2d/vae.yaml (the paper's settings) where a short CPU run needs it: Adam 1e-3 instead
-# of 1e-4 and per-parameter archive normalisation on (both make the few thousand steps count), 3% of the elites
+# of 1e-4, decayed along a cosine to 1e-5 by the last step so the final weights settle, and per-parameter
+# archive normalisation on (both make the few thousand steps count), 3% of the elites
 # held out instead of 10% (the archive is small and reconstruction asks for every elite), rollouts of the
 # 50-region CVT subset with 10 episodes every 50 epochs instead of 50 episodes every 10.
 seed_everything: 0
@@ -14,6 +15,8 @@ model:
     kl_coef: 1.0e-06
     functional_weight: 0.0
     lr: 1.0e-03
+    lr_schedule: cosine
+    lr_final_fraction: 0.01
 data:
   class_path: lightning_pdiff.data.PolicyDataModule
   init_args:
@@ -23,7 +26,7 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 400
+  max_epochs: 1000
   gradient_clip_val: 1.0
   log_every_n_steps: 10
   default_root_dir: runs/walker2d_cpu/vae
@@ -55,3 +58,6 @@ trainer:
         save_last: true
         auto_insert_metric_name: false
         filename: "latest-epoch{epoch:04d}"
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step

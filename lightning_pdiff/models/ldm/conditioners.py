@@ -9,6 +9,7 @@ teaches the network the unconditional score that classifier-free guidance needs 
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any, ClassVar
@@ -116,26 +117,65 @@ class Conditioner(nn.Module, ABC):
 class MeasureConditioner(Conditioner):
     """Measures -> one condition token through an MLP (paper: ``k -> 256 -> 256``).
 
+    With ``fourier_features > 0`` the MLP reads random Fourier features of the measures instead of the raw
+    numbers: ``sin`` and ``cos`` of ``2 pi m B`` for a fixed Gaussian ``B`` of shape ``(k, F)`` and standard
+    deviation ``fourier_scale`` (Tancik et al., 2020). An archive's neighbouring cells (0.04 apart on a 25 x 25
+    grid) hold unrelated elites, so the map from measures to latents changes on that scale; an MLP on raw
+    measures in [0, 1] learns such a function very slowly (spectral bias). Measured on the shipped walker2d
+    archive, regressing its 366 latents from their measures for 3000 steps: the raw MLP picks the right elite for
+    3% of the cells, Fourier features of scale 10 for 91-99%. ``B`` is drawn from ``fourier_seed`` and saved as a
+    buffer, so a checkpoint rebuilds the same features.
+
     Args:
         measure_dim: Number of measures ``k``.
         d_cond: Token size (paper: 256).
         hidden: Hidden width (paper: 256).
+        fourier_features: Frequencies ``F`` (0: raw measures, the paper's encoder).
+        fourier_scale: Standard deviation of the frequencies, in cycles per unit of measure.
+        fourier_seed: Seed of the frequencies.
     """
 
     batch_key: ClassVar[str] = "measures"
 
-    def __init__(self, measure_dim: int, d_cond: int = 256, hidden: int = 256) -> None:
+    def __init__(
+        self,
+        measure_dim: int,
+        d_cond: int = 256,
+        hidden: int = 256,
+        fourier_features: int = 0,
+        fourier_scale: float = 10.0,
+        fourier_seed: int = 0,
+    ) -> None:
         super().__init__(d_cond)
         if measure_dim < 1:
             raise ValueError(f"measure_dim must be positive, got {measure_dim}")
+        if fourier_features < 0:
+            raise ValueError(f"fourier_features must be >= 0, got {fourier_features}")
+        if fourier_features and not fourier_scale > 0:
+            raise ValueError(f"fourier_scale must be positive, got {fourier_scale}")
         self.measure_dim = measure_dim
-        self.net = nn.Sequential(nn.Linear(measure_dim, hidden), nn.SiLU(), nn.Linear(hidden, d_cond))
+        self.fourier_features = fourier_features
+        frequencies = torch.randn(measure_dim, fourier_features, generator=torch.Generator().manual_seed(fourier_seed))
+        # Not saved when unused: checkpoints of the raw encoder keep their keys.
+        self.register_buffer("frequencies", frequencies * fourier_scale, persistent=fourier_features > 0)
+        in_dim = 2 * fourier_features if fourier_features else measure_dim
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.SiLU(), nn.Linear(hidden, d_cond))
+
+    frequencies: torch.Tensor
+
+    def features(self, measures: torch.Tensor) -> torch.Tensor:
+        """The MLP's input: the measures, or their Fourier features ``(B, 2F)``."""
+        if not self.fourier_features:
+            return measures
+        angles = (2 * math.pi) * (measures @ self.frequencies)
+        return torch.cat([angles.sin(), angles.cos()], dim=1)
 
     def forward(self, conditions: torch.Tensor) -> Condition:
         """``(B, k)`` measures -> tokens ``(B, 1, d_cond)``."""
         if conditions.dim() != 2 or conditions.shape[1] != self.measure_dim:
             raise ValueError(f"expected measures of shape (B, {self.measure_dim}), got {tuple(conditions.shape)}")
-        tokens = self.net(conditions.to(self.device, self.null_token.dtype)).unsqueeze(1)
+        measures = conditions.to(self.device, self.null_token.dtype)
+        tokens = self.net(self.features(measures)).unsqueeze(1)
         return Condition(tokens, torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device))
 
 

@@ -27,6 +27,7 @@ from lightning_pdiff.models.ldm.conditioners import (
     MeasureConditioner,
     TextConditioner,
 )
+from lightning_pdiff.models.optim import LRSchedule, with_schedule
 from lightning_pdiff.models.ldm.unet import ConditionalUNet, LatentDiffusion
 from lightning_pdiff.models.protocols import GeneratedPolicies
 from lightning_pdiff.models.vae.lightning_module import VAEModule
@@ -65,6 +66,10 @@ class LatentDiffusionModule(L.LightningModule):
         condition_embedding: Add the condition to the UNet's time embedding too (see
             :class:`~lightning_pdiff.models.ldm.unet.ConditionalUNet`); False is the paper's UNet.
         measure_hidden: Hidden width of the measure encoder (paper: 256).
+        measure_fourier_features: Random Fourier features of the measures fed to the measure encoder (0: raw
+            measures, the paper's encoder); see
+            :class:`~lightning_pdiff.models.ldm.conditioners.MeasureConditioner`.
+        measure_fourier_scale: Their frequencies' standard deviation, in cycles per unit of measure.
         num_train_steps: Diffusion steps ``T`` (paper: 600).
         beta_schedule: ``"cosine"`` (paper) or ``"linear"``.
         beta_start: First beta of the linear schedule.
@@ -73,6 +78,10 @@ class LatentDiffusionModule(L.LightningModule):
         cond_dropout: Share of training conditions replaced by the null condition (0: no guidance possible).
         lr: AdamW learning rate of the UNet and conditioner heads (paper: 1e-3).
         weight_decay: AdamW weight decay.
+        lr_schedule: ``"constant"`` (paper) or ``"cosine"``: decay per step to ``lr_final_fraction`` of each
+            group's rate at the end of training (see :mod:`lightning_pdiff.models.optim`).
+        lr_warmup_steps: Linear warm-up steps of the cosine schedule.
+        lr_final_fraction: Share of the rates left at the end of the cosine schedule.
         text_encoder: Hub id or local folder of the text encoder (text conditioning); see
             :class:`~lightning_pdiff.models.ldm.conditioners.TextConditioner`.
         text_encoder_config: ``T5Config`` arguments for a random text encoder instead (tests, smoke runs).
@@ -103,6 +112,8 @@ class LatentDiffusionModule(L.LightningModule):
         dropout: float = 0.0,
         condition_embedding: bool = False,
         measure_hidden: int = 256,
+        measure_fourier_features: int = 0,
+        measure_fourier_scale: float = 10.0,
         num_train_steps: int = 600,
         beta_schedule: BetaSchedule = "cosine",
         beta_start: float = 1e-4,
@@ -111,6 +122,9 @@ class LatentDiffusionModule(L.LightningModule):
         cond_dropout: float = 0.1,
         lr: float = 1e-3,
         weight_decay: float = 0.01,
+        lr_schedule: LRSchedule = "constant",
+        lr_warmup_steps: int = 0,
+        lr_final_fraction: float = 0.01,
         text_encoder: str = DEFAULT_TEXT_ENCODER,
         text_encoder_config: dict[str, Any] | None = None,
         text_lr: float = 1e-4,
@@ -152,7 +166,9 @@ class LatentDiffusionModule(L.LightningModule):
 
         conditioner: Conditioner
         if conditioning == "measures":
-            conditioner = MeasureConditioner(measure_dim, d_cond, measure_hidden)
+            conditioner = MeasureConditioner(
+                measure_dim, d_cond, measure_hidden, measure_fourier_features, measure_fourier_scale
+            )
         else:
             conditioner = TextConditioner(text_encoder, d_cond, text_max_length, text_encoder_config, local_files_only)
         unet = ConditionalUNet(
@@ -305,7 +321,7 @@ class LatentDiffusionModule(L.LightningModule):
         loss = self._eval_loss(batch, batch_idx)
         self.log("test/loss", loss, on_epoch=True, batch_size=len(batch["index"]), sync_dist=True)
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
+    def configure_optimizers(self) -> Any:
         text_params = []
         if isinstance(self.conditioner, TextConditioner):
             text_params = list(self.conditioner.encoder.parameters())
@@ -317,7 +333,13 @@ class LatentDiffusionModule(L.LightningModule):
         # The fused kernel is several times faster than the per-tensor loop on CPU, where the step is a large
         # share of a training step.
         fused = self.device.type in ("cpu", "cuda")
-        return torch.optim.AdamW(groups, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay, fused=fused)
+        optimizer = torch.optim.AdamW(groups, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay, fused=fused)
+        h = self.hparams
+        if h.lr_schedule == "constant":
+            return optimizer
+        return with_schedule(
+            optimizer, h.lr_schedule, self.trainer.estimated_stepping_batches, h.lr_warmup_steps, h.lr_final_fraction
+        )
 
     # ------------------------------------------------------------------ sampling
     def _raw_conditions(

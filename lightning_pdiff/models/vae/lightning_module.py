@@ -12,6 +12,7 @@ import torch
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule
 from lightning_pdiff.models.compression import count_parameters
+from lightning_pdiff.models.optim import LRSchedule, with_schedule
 from lightning_pdiff.models.vae.loss import VAELoss, VAELossTerms
 from lightning_pdiff.models.vae.torch_model import PolicyVAE
 
@@ -59,6 +60,10 @@ class VAEModule(L.LightningModule):
         functional_weight: Weight of the action-error term (0: logged only).
         functional_states: States drawn per policy for the action error.
         lr: Adam learning rate (paper: 1e-4).
+        lr_schedule: ``"constant"`` (paper) or ``"cosine"``: decay per step to ``lr_final_fraction * lr`` at the
+            end of training (see :mod:`lightning_pdiff.models.optim`).
+        lr_warmup_steps: Linear warm-up steps of the cosine schedule.
+        lr_final_fraction: Share of ``lr`` left at the end of the cosine schedule.
     """
 
     def __init__(
@@ -80,6 +85,9 @@ class VAEModule(L.LightningModule):
         functional_weight: float = 0.0,
         functional_states: int = 32,
         lr: float = 1e-4,
+        lr_schedule: LRSchedule = "constant",
+        lr_warmup_steps: int = 0,
+        lr_final_fraction: float = 0.01,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -221,10 +229,17 @@ class VAEModule(L.LightningModule):
         terms = self.compute_losses(batch, sample=False)
         self._log_terms("test", terms, batch["params"].shape[0])
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        """Adam; the fused kernel where this torch supports it on the device (CPU since torch 2.4): the decoder's
-        dictionaries make the update a large share of a step, and the per-tensor loop costs several times more."""
+    def configure_optimizers(self) -> Any:
+        """Adam, with the ``lr_schedule``; the fused kernel where this torch supports it on the device (CPU since
+        torch 2.4): the decoder's dictionaries make the update a large share of a step, and the per-tensor loop
+        costs several times more."""
         try:
-            return torch.optim.Adam(self.parameters(), lr=self.lr, fused=True)
+            optimizer = torch.optim.Adam(self.parameters(), lr=self.lr, fused=True)
         except RuntimeError:
-            return torch.optim.Adam(self.parameters(), lr=self.lr)
+            optimizer = torch.optim.Adam(self.parameters(), lr=self.lr)
+        h = self.hparams
+        if h.lr_schedule == "constant":
+            return optimizer
+        return with_schedule(
+            optimizer, h.lr_schedule, self.trainer.estimated_stepping_batches, h.lr_warmup_steps, h.lr_final_fraction
+        )
