@@ -36,7 +36,7 @@ def test_the_shipped_tree_is_complete():
     assert names == {f"{e}/{k}.yaml" for e in envs for k in ("vae", "ldm", "ldm_text")} | {
         "quickstart/vae.yaml", "quickstart/ldm.yaml",
         # the CPU-hour runs of the README's fidelity table
-        "walker2d/vae_cpu.yaml", "walker2d/ldm_cpu.yaml", "walker2d/ldm_cpu_cond_emb.yaml",
+        "walker2d/vae_cpu.yaml", "walker2d/ldm_cpu.yaml", "walker2d/ldm_cpu_fourier.yaml",
     }
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
 

@@ -1,7 +1,8 @@
-# Quickstart LDM: the walker2d measure-conditioned LDM sized for a 2-core CPU (a few minutes). Paper UNet and
-# schedule, with the condition also in the time embedding (condition_embedding: on the shipped archive it learns
-# the measure -> policy map about 2.5 times faster than the paper's cross-attention alone); more epochs than
-# steps would suggest (tiny archive), rollouts of a 25-region CVT subset with 4 episodes every 50 epochs. `pdiff quickstart` passes the VAE checkpoint; by hand:
+# Quickstart LDM: the walker2d measure-conditioned LDM sized for a 2-core CPU (a few minutes). The paper's UNet
+# and schedule with the changes of conf/walker2d/ldm_cpu_fourier.yaml, which let it find each cell's own elite:
+# Fourier features of the measures, the condition also in the time embedding, clean-latent prediction, and a
+# cosine learning-rate decay; more epochs than steps would suggest (tiny archive), rollouts of a 25-region CVT
+# subset with 4 episodes every 50 epochs. `pdiff quickstart` passes the VAE checkpoint; by hand:
 #   pdiff fit --config conf/quickstart/ldm.yaml --model.init_args.vae_checkpoint runs/quickstart/vae/checkpoints/last.ckpt
 seed_everything: 0
 model:
@@ -10,6 +11,8 @@ model:
     vae_checkpoint: runs/quickstart/vae/checkpoints/last.ckpt
     conditioning: measures
     condition_embedding: true
+    measure_fourier_features: 64
+    measure_fourier_scale: 10.0
     model_channels: 64
     channel_mult: [1, 2, 4]
     num_res_blocks: 1
@@ -17,9 +20,11 @@ model:
     d_cond: 256
     num_train_steps: 600
     beta_schedule: cosine
-    prediction_type: epsilon
+    prediction_type: sample
     cond_dropout: 0.1
     lr: 1.0e-03
+    lr_schedule: cosine
+    lr_final_fraction: 0.01
     num_sampling_steps: 100
     eta: 0.0
     guidance_scale: 1.0

@@ -1,6 +1,7 @@
 # Quickstart VAE: the walker2d VAE sized for a 2-core CPU (a few minutes). Differences from
-# conf/walker2d/vae.yaml: a higher learning rate and few epochs; rollouts of a 25-region CVT subset with 4
-# episodes every 10 epochs.  pdiff quickstart   (or: pdiff fit --config conf/quickstart/vae.yaml)
+# conf/walker2d/vae.yaml: a higher learning rate, decayed along a cosine, and few epochs; rollouts of a
+# 25-region CVT subset with 4 episodes every 10 epochs.
+#   pdiff quickstart   (or: pdiff fit --config conf/quickstart/vae.yaml)
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.vae.VAEModule
@@ -10,6 +11,8 @@ model:
     normalize: true
     kl_coef: 1.0e-06
     lr: 1.0e-03
+    lr_schedule: cosine
+    lr_final_fraction: 0.01
 data:
   class_path: lightning_pdiff.data.PolicyDataModule
   init_args:

@@ -38,6 +38,12 @@ def _add_rollout_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def add_sampling_options(p: argparse.ArgumentParser) -> None:
+    """The LDM sampling settings a command may override."""
+    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance (default: the model's)")
+    p.add_argument("--num-steps", type=int, help="DDIM steps (default: the model's)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reconstruct",
@@ -48,8 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True, type=Path, help="a VAE or LDM checkpoint from pdiff fit")
     p.add_argument("--archive", help="archive to reconstruct (default: the one the model was trained on)")
     p.add_argument("--labels", type=Path, help="labels JSON {elite index: label} for a text model")
-    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance (default: the model's)")
-    p.add_argument("--num-steps", type=int, help="DDIM steps (default: the model's)")
+    add_sampling_options(p)
     _add_rollout_options(p)
     add_read_options(p)
     p.set_defaults(func=cmd_reconstruct)

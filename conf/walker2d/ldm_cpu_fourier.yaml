@@ -1,7 +1,13 @@
-# conf/walker2d/ldm_cpu.yaml with the condition also added to the UNet's time embedding (condition_embedding),
-# so every ResBlock sees the requested measures, not only the middle cross-attention. Needs the VAE of
+# The recommended walker2d measure-conditioned LDM on a 2-core CPU (about 15 minutes). Needs the VAE of
 # conf/walker2d/vae_cpu.yaml:
-#   pdiff fit --config conf/walker2d/ldm_cpu_cond_emb.yaml
+#   pdiff fit --config conf/walker2d/ldm_cpu_fourier.yaml
+# conf/walker2d/ldm_cpu.yaml (the paper's UNet) with the changes that let the model find each cell's own elite
+# (`pdiff evaluate latents` measures it; README "Fidelity on the shipped archive"):
+# - Fourier features of the measures (measure_fourier_features): neighbouring cells hold unrelated elites, and
+#   an MLP on raw measures learns such a map very slowly;
+# - the condition also in the UNet's time embedding (condition_embedding), so every ResBlock sees it;
+# - the network predicts the clean latent (prediction_type: sample) instead of the noise;
+# - the learning rate decays along a cosine to 1e-5, over 1000 epochs.
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.ldm.LatentDiffusionModule
@@ -9,6 +15,8 @@ model:
     vae_checkpoint: runs/walker2d_cpu/vae/checkpoints/last.ckpt
     conditioning: measures
     condition_embedding: true
+    measure_fourier_features: 64
+    measure_fourier_scale: 10.0
     model_channels: 64
     channel_mult: [1, 2, 4]
     num_res_blocks: 1
@@ -16,9 +24,11 @@ model:
     d_cond: 256
     num_train_steps: 600
     beta_schedule: cosine
-    prediction_type: epsilon
+    prediction_type: sample
     cond_dropout: 0.1
     lr: 1.0e-03
+    lr_schedule: cosine
+    lr_final_fraction: 0.01
     num_sampling_steps: 100
     eta: 0.0
     guidance_scale: 1.0
@@ -31,14 +41,14 @@ data:
 trainer:
   accelerator: cpu
   devices: 1
-  max_epochs: 2000
+  max_epochs: 1000
   log_every_n_steps: 10
-  default_root_dir: runs/walker2d_cpu/ldm_cond_emb
+  default_root_dir: runs/walker2d_cpu/ldm_fourier
   logger:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args:
       save_dir: runs/walker2d_cpu
-      name: ldm_cond_emb
+      name: ldm_fourier
   callbacks:
     - class_path: callbacks.RolloutEvaluation
       init_args:
@@ -47,7 +57,7 @@ trainer:
         num_episodes: 10
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        dirpath: runs/walker2d_cpu/ldm_cond_emb/checkpoints
+        dirpath: runs/walker2d_cpu/ldm_fourier/checkpoints
         monitor: rollout/mean_error_in_measure
         mode: min
         every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
@@ -56,9 +66,12 @@ trainer:
         filename: "epoch{epoch:04d}-mem{rollout/mean_error_in_measure:.3f}"
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:              # the latest epoch, also as last.ckpt (resume: --ckpt_path last)
-        dirpath: runs/walker2d_cpu/ldm_cond_emb/checkpoints
+        dirpath: runs/walker2d_cpu/ldm_fourier/checkpoints
         every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
         save_top_k: 1         # no monitor: keeps the most recent
         save_last: true
         auto_insert_metric_name: false
         filename: "latest-epoch{epoch:04d}"
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step

@@ -1,0 +1,57 @@
+"""``pdiff evaluate latents``: the latent recall of a measure-conditioned LDM (seconds, no rollouts)::
+
+    pdiff evaluate latents --checkpoint runs/walker2d_cpu/ldm_fourier/checkpoints/last.ckpt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lightning_pdiff.cli.archive import add_read_options, read
+from lightning_pdiff.cli.reconstruct import add_sampling_options
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "latents",
+        help="how often the LDM's sample for an elite's measures lands on that elite's own latent (no rollouts)",
+        description="Latent recall (lightning_pdiff.evaluation.latents): condition on every elite's measures, "
+        "sample, and compare with the VAE's latent of that elite.",
+    )
+    p.add_argument("--checkpoint", required=True, type=Path, help="a measure-conditioned LDM checkpoint")
+    p.add_argument("--archive", help="default: the archive the model was trained on")
+    add_sampling_options(p)
+    p.add_argument("--seed", type=int, default=0, help="sampling seed")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    add_read_options(p)
+    p.set_defaults(func=cmd_latents)
+
+
+def cmd_latents(args: argparse.Namespace) -> int:
+    import torch
+
+    from lightning_pdiff.evaluation.latents import latent_recall
+    from lightning_pdiff.models.loading import load_generator
+
+    loaded = load_generator(args.checkpoint)
+    archive_path = args.archive or loaded.archive_path
+    if archive_path is None:
+        raise ValueError(f"{args.checkpoint}: records no training archive; pass --archive")
+    archive = read(args, archive_path)
+    if loaded.model.policy_spec != archive.spec:
+        raise ValueError(
+            f"{archive_path}: its policies ({archive.spec.describe()}) differ from the model's in {args.checkpoint}"
+        )
+    with torch.no_grad():
+        report = latent_recall(loaded.model, archive, args.guidance_scale, args.num_steps, args.seed)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"{report['num_elites']} elites of {archive_path}")
+    print(f"recall (nearest archive latent is the requested elite's)  {report['recall']:.3f}")
+    print(f"median |z_sampled - z_own| / nearest-neighbour gap         {report['median_relative_error']:.3f}")
+    print(f"mean |z_sampled - z_own| {report['mean_latent_error']:.4f}, median gap {report['median_neighbour_gap']:.4f}, "
+          f"latent std {report['latent_std']:.4f}")
+    return 0
