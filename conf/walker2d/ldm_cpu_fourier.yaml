@@ -7,7 +7,8 @@
 #   an MLP on raw measures learns such a map very slowly;
 # - the condition also in the UNet's time embedding (condition_embedding), so every ResBlock sees it;
 # - the network predicts the clean latent (prediction_type: sample) instead of the noise;
-# - the learning rate decays along a cosine to 1e-5, over 1000 epochs.
+# - the learning rate decays along a cosine to 1e-5, over 1000 epochs;
+# - every elite is trained on, as in the VAE's config (val_fraction 0; val/loss is then on training elites).
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.ldm.LatentDiffusionModule
@@ -37,7 +38,7 @@ data:
   init_args:
     archive_path: data/walker2d_me_25x25.safetensors
     batch_size: 32
-    val_fraction: 0.03
+    val_fraction: 0.0
 trainer:
   accelerator: cpu
   devices: 1

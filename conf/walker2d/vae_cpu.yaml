@@ -1,16 +1,18 @@
 # The walker2d VAE sized for a 2-core CPU (about 30 minutes), used for the README's fidelity table:
 #   pdiff fit --config conf/walker2d/vae_cpu.yaml
 # Departs from conf/walker2d/vae.yaml (the paper's settings) where a short CPU run needs it: Adam 1e-3 instead
-# of 1e-4, decayed along a cosine to 1e-5 by the last step so the final weights settle, and per-parameter
-# archive normalisation on (both make the few thousand steps count), 3% of the elites
-# held out instead of 10% (the archive is small and reconstruction asks for every elite), rollouts of the
+# of 1e-4, decayed along a cosine to 1e-5 by the last step so the final weights settle, per-parameter
+# archive normalisation on (both make the few thousand steps count), the GHN32 decoder (the paper's most
+# faithful size: on this archive it halves the training action error of GHN16, 0.058 vs 0.097), no elites
+# held out instead of 10% (val_fraction 0: reconstruction asks for every elite, and the rollouts of the CVT
+# subset are the validation; val/loss is then computed on training elites), rollouts of the
 # 50-region CVT subset with 10 episodes every 50 epochs instead of 50 episodes every 10.
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.vae.VAEModule
   init_args:
     latent_shape: [4, 4, 4]
-    ghn_hidden: 16
+    ghn_hidden: 32
     normalize: true
     kl_coef: 1.0e-06
     functional_weight: 0.0
@@ -22,7 +24,7 @@ data:
   init_args:
     archive_path: data/walker2d_me_25x25.safetensors
     batch_size: 32
-    val_fraction: 0.03
+    val_fraction: 0.0
 trainer:
   accelerator: cpu
   devices: 1
