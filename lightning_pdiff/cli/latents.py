@@ -9,8 +9,8 @@ import argparse
 import json
 from pathlib import Path
 
-from lightning_pdiff.cli.archive import add_read_options, read
-from lightning_pdiff.cli.reconstruct import add_sampling_options
+from lightning_pdiff.cli.archive import add_read_options
+from lightning_pdiff.cli.reconstruct import add_sampling_options, model_archive
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,14 +36,7 @@ def cmd_latents(args: argparse.Namespace) -> int:
     from lightning_pdiff.models.loading import load_generator
 
     loaded = load_generator(args.checkpoint)
-    archive_path = args.archive or loaded.archive_path
-    if archive_path is None:
-        raise ValueError(f"{args.checkpoint}: records no training archive; pass --archive")
-    archive = read(args, archive_path)
-    if loaded.model.policy_spec != archive.spec:
-        raise ValueError(
-            f"{archive_path}: its policies ({archive.spec.describe()}) differ from the model's in {args.checkpoint}"
-        )
+    archive_path, archive = model_archive(args, loaded)
     with torch.no_grad():
         report = latent_recall(loaded.model, archive, args.guidance_scale, args.num_steps, args.seed)
     if args.json:

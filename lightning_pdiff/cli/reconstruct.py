@@ -170,6 +170,22 @@ def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- commands
+def model_archive(args: argparse.Namespace, loaded: Any) -> tuple[str, Any]:
+    """``(path, archive)``: ``--archive``, else the archive the checkpoint was trained on, checked to hold the
+    model's policies."""
+    archive_path = args.archive or loaded.archive_path
+    if archive_path is None:
+        raise ValueError(f"{args.checkpoint}: records no training archive; pass --archive")
+    archive = read(args, archive_path)
+    spec = loaded.model.policy_spec
+    if spec != archive.spec:
+        raise ValueError(
+            f"{archive_path}: its policies ({archive.spec.describe()}) differ from the model's "
+            f"({spec.describe()}) in {args.checkpoint}"
+        )
+    return archive_path, archive
+
+
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from lightning_pdiff.data.datamodules import load_labels_json
     from lightning_pdiff.evaluation.fidelity import reconstruction_report
@@ -178,16 +194,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     refuse_existing(args.out / REPORT, args.overwrite)
     settings = _settings(args)
     loaded = load_model(args.checkpoint)
-    archive_path = args.archive or loaded.archive_path
-    if archive_path is None:
-        raise ValueError(f"{args.checkpoint}: records no training archive; pass --archive")
-    archive = read(args, archive_path)
+    archive_path, archive = model_archive(args, loaded)
     model = loaded.model
-    if model.policy_spec != archive.spec:
-        raise ValueError(
-            f"{archive_path}: its policies ({archive.spec.describe()}) differ from the model's "
-            f"({model.policy_spec.describe()}) in {args.checkpoint}"
-        )
     if args.labels is not None:
         archive.labels = load_labels_json(args.labels, len(archive))
     if loaded.kind == "ldm":

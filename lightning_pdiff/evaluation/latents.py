@@ -20,18 +20,9 @@ import torch
 
 
 @torch.no_grad()
-def archive_latents(model: Any, archive: Any, batch_size: int = 512) -> torch.Tensor:
+def archive_latents(model: Any, archive: Any) -> torch.Tensor:
     """The VAE's posterior means ``(N, C*H*W)`` of every elite, in the VAE's units."""
-    chunks = []
-    for s in range(0, len(archive), batch_size):
-        rows = slice(s, s + batch_size)
-        params, obs_mean, obs_var = (
-            torch.from_numpy(np.array(a[rows], dtype=np.float32)).to(model.device)
-            for a in (archive.params, archive.obs_mean, archive.obs_var)
-        )
-        mean, _ = model.vae.encode(params, obs_mean, obs_var)
-        chunks.append(mean.flatten(1))
-    return torch.cat(chunks)
+    return torch.cat([mean.flatten(1) for _, mean in model.encode_rows(archive, np.arange(len(archive)))])
 
 
 def recall_statistics(sampled: torch.Tensor, own: torch.Tensor) -> dict[str, float]:

@@ -54,3 +54,14 @@ def with_schedule(
         optimizer, lambda step: cosine_factor(step, total, warmup_steps, final_fraction)
     )
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def scheduled(module: Any, optimizer: torch.optim.Optimizer) -> Any:
+    """``configure_optimizers``' return value for a module with the ``lr_schedule``, ``lr_warmup_steps`` and
+    ``lr_final_fraction`` hyperparameters, decaying over its trainer's steps (only asked for when it decays)."""
+    h = module.hparams
+    if h.lr_schedule == "constant":
+        return optimizer
+    return with_schedule(
+        optimizer, h.lr_schedule, module.trainer.estimated_stepping_batches, h.lr_warmup_steps, h.lr_final_fraction
+    )

@@ -18,6 +18,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from lightning_pdiff.archive.archive import Archive
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule
 from lightning_pdiff.diffusion.schedulers import BetaSchedule, DDPMScheduler, PredictionType
@@ -27,8 +28,8 @@ from lightning_pdiff.models.ldm.conditioners import (
     MeasureConditioner,
     TextConditioner,
 )
-from lightning_pdiff.models.optim import LRSchedule, with_schedule
 from lightning_pdiff.models.ldm.unet import ConditionalUNet, LatentDiffusion
+from lightning_pdiff.models.optim import LRSchedule, scheduled
 from lightning_pdiff.models.protocols import GeneratedPolicies
 from lightning_pdiff.models.vae.lightning_module import VAEModule
 from lightning_pdiff.models.vae.torch_model import PolicyVAE
@@ -231,11 +232,9 @@ class LatentDiffusionModule(L.LightningModule):
             raise ValueError("text conditioning needs a LatentDataModule with use_labels=True")
         return datamodule
 
-    def _encode_rows(
-        self, datamodule: ArchiveDataModule, rows: np.ndarray
-    ) -> Iterator[tuple[np.ndarray, torch.Tensor]]:
-        """``(rows, posterior means (n, C, H, W))`` chunk by chunk, rows read in sorted order (memmap friendly)."""
-        archive = datamodule.archive
+    def encode_rows(self, archive: Archive, rows: np.ndarray) -> Iterator[tuple[np.ndarray, torch.Tensor]]:
+        """The VAE's posterior means of ``archive``'s ``rows``: ``(rows, means (n, C, H, W))`` chunk by chunk, rows
+        read in sorted order (memmap friendly), in the VAE's units (no latent scale)."""
         rows = np.sort(np.asarray(rows))
         step = self.hparams.encode_batch_size
         for s in range(0, len(rows), step):
@@ -263,7 +262,7 @@ class LatentDiffusionModule(L.LightningModule):
         total = torch.zeros((), dtype=torch.float64, device=self.device)
         total_sq = torch.zeros((), dtype=torch.float64, device=self.device)
         count = 0
-        for r, mean in self._encode_rows(dm, rows):
+        for r, mean in self.encode_rows(dm.archive, rows):
             if cache is not None:
                 cache[torch.from_numpy(r).to(self.device)] = mean
             in_train = torch.from_numpy(np.isin(r, dm.train_indices)).to(self.device)
@@ -334,12 +333,7 @@ class LatentDiffusionModule(L.LightningModule):
         # share of a training step.
         fused = self.device.type in ("cpu", "cuda")
         optimizer = torch.optim.AdamW(groups, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay, fused=fused)
-        h = self.hparams
-        if h.lr_schedule == "constant":
-            return optimizer
-        return with_schedule(
-            optimizer, h.lr_schedule, self.trainer.estimated_stepping_batches, h.lr_warmup_steps, h.lr_final_fraction
-        )
+        return scheduled(self, optimizer)
 
     # ------------------------------------------------------------------ sampling
     def _raw_conditions(

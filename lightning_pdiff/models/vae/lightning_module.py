@@ -12,7 +12,7 @@ import torch
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule
 from lightning_pdiff.models.compression import count_parameters
-from lightning_pdiff.models.optim import LRSchedule, with_schedule
+from lightning_pdiff.models.optim import LRSchedule, scheduled
 from lightning_pdiff.models.vae.loss import VAELoss, VAELossTerms
 from lightning_pdiff.models.vae.torch_model import PolicyVAE
 
@@ -237,9 +237,4 @@ class VAEModule(L.LightningModule):
             optimizer = torch.optim.Adam(self.parameters(), lr=self.lr, fused=True)
         except RuntimeError:
             optimizer = torch.optim.Adam(self.parameters(), lr=self.lr)
-        h = self.hparams
-        if h.lr_schedule == "constant":
-            return optimizer
-        return with_schedule(
-            optimizer, h.lr_schedule, self.trainer.estimated_stepping_batches, h.lr_warmup_steps, h.lr_final_fraction
-        )
+        return scheduled(self, optimizer)
