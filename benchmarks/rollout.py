@@ -57,7 +57,9 @@ def main(args: Sequence[str] | None = None) -> float:
     import jax.numpy as jnp
     import numpy as np
     import torch
-    from brax import envs as brax_envs
+    from lightning_pdiff.envs import import_brax_envs
+
+    brax_envs = import_brax_envs()
 
     from lightning_pdiff.archive.spec import PolicySpec
     from lightning_pdiff.evaluation import evaluator as ev_mod

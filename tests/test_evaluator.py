@@ -245,3 +245,20 @@ def test_cache_and_gpu_memory_settings(tmp_path: "os.PathLike[str]") -> None:
     )
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_PYTHON_CLIENT_PREALLOCATE", "PDIFF_JAX_CACHE")}
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=120)
+
+
+def test_early_stop_gives_the_full_length_results(spec: PolicySpec, policies: tuple) -> None:
+    """Stopping once every episode is done (the default) changes no number: the same policies scanned for all
+    ``T`` steps give the same returns, lengths, measures and observation sums. ``T = 75`` is not a multiple of
+    the 50-step block, so the steps past ``T`` in the last block must be masked too; the constant-action
+    policy falls before ``T`` and the others do not."""
+    t = 75
+    full = Evaluator(ENV, spec, num_policies=B, num_episodes=E, episode_length=t, early_stop=False)
+    early = Evaluator(ENV, spec, num_policies=B, num_episodes=E, episode_length=t)
+    a, b = full.evaluate(*policies, seed=3), early.evaluate(*policies, seed=3)
+    assert (a.episode_lengths[2] < t).all() and (a.episode_lengths[0] == t).all()
+    np.testing.assert_array_equal(b.episode_lengths, a.episode_lengths)
+    np.testing.assert_allclose(b.episode_returns, a.episode_returns, rtol=1e-6)
+    np.testing.assert_allclose(b.episode_measures, a.episode_measures, atol=1e-7)
+    np.testing.assert_allclose(b.obs_sum, a.obs_sum, rtol=1e-6)
+    np.testing.assert_allclose(b.forward_distance, a.forward_distance, rtol=1e-5, atol=1e-6)

@@ -94,3 +94,52 @@ def test_running_obs_stats_merge_matches_numpy():
     allx = np.concatenate(chunks)
     np.testing.assert_allclose(stats.mean, allx.mean(0))
     np.testing.assert_allclose(stats.var, allx.var(0))
+
+
+def test_history_platform_and_survival_are_recorded(finished):
+    gen, _, out = finished
+    archive = load_archive(out)
+    history = archive.metadata["history"]
+    assert [row["iteration"] for row in history] == [2, 4, 6]  # every checkpoint, and the end
+    assert history[-1]["evaluations"] == 6 * 8 and history[-1]["elites"] == len(archive)
+    assert all(a["coverage"] <= b["coverage"] for a, b in zip(history, history[1:]))
+    alive = np.mean(archive.extras["min_length"] >= CFG.episode_length)
+    assert history[-1]["alive_share"] == pytest.approx(alive)
+    assert (archive.extras["min_length"] <= archive.traj_lengths).all()
+    assert archive.metadata["platform"]["packages"]["brax"] and archive.metadata["platform"]["cpu"]["model"]
+
+
+def test_resume_without_a_checkpoint_never_replaces_a_finished_archive(finished):
+    """--resume with the checkpoint gone used to start over and swap the finished archive for a new one."""
+    gen, _, out = finished
+    copy = out.with_name("finished_copy.safetensors")
+    copy.write_bytes(out.read_bytes())
+    before = copy.read_bytes()
+    with pytest.raises(FileExistsError, match="checkpoint .* is missing"):
+        ArchiveGenerator(CFG, copy, resume=True, progress=False)
+    assert copy.read_bytes() == before
+
+
+def test_zero_iterations_is_refused():
+    with pytest.raises(ValueError, match="at least 1"):
+        dataclasses.replace(CFG, iterations=0)
+
+
+def test_cma_mae_runs_resumes_and_says_so(tmp_path):
+    """CMA-MAE (sep-CMA-ES emitters) on the same compiled shape: elites, history, and a resume from the
+    checkpoint that rebuilds the emitters from the best elite."""
+    cfg = dataclasses.replace(CFG, algorithm="cma_mae", num_emitters=2, iterations=4)
+    out = tmp_path / "c.safetensors"
+    gen = ArchiveGenerator(cfg, out, progress=False)
+    assert gen.search_archive is not gen.archive  # soft thresholds live in their own archive
+    gen.run()
+    archive = load_archive(out)
+    assert len(archive) > 0 and "CMA-MAE" in archive.metadata["generator"]
+    assert archive.metadata["generator_config"]["es"] == "sep_cma_es"
+    longer = dataclasses.replace(cfg, iterations=6)
+    resumed = ArchiveGenerator(longer, out, resume=True, progress=False)
+    assert resumed.iteration == 4 and len(resumed.archive) == len(archive)
+    final = resumed.run()
+    assert resumed.evaluations == 6 * 8 and len(final) >= len(archive)
+    with pytest.raises(ValueError, match="multiple of --num-emitters"):
+        dataclasses.replace(cfg, num_emitters=3)

@@ -93,15 +93,22 @@ def cmd_generate(args: argparse.Namespace) -> int:
         episode_length=args.episode_length,
         backend=args.backend,
         seed=args.seed,
+        algorithm=args.algorithm,
         iso_sigma=args.iso_sigma,
         line_sigma=args.line_sigma,
+        es=args.es,
+        sigma0=args.sigma0,
+        num_emitters=args.num_emitters,
+        learning_rate=args.learning_rate,
+        threshold_min=args.threshold_min,
         checkpoint_every=args.checkpoint_every,
     )
     state = archive.metadata["generator_state"]
+    alive = archive.metadata["history"][-1]["alive_share"]
     print(
         f"wrote {args.out}: {len(archive)} elites, coverage {archive.coverage:.3f}, "
-        f"QD score {archive.qd_score('ppga'):.1f} (PPGA offset), {state['evaluations']} evaluations "
-        f"in {state['elapsed_s']:.0f} s"
+        f"QD score {archive.qd_score('ppga'):.1f} (PPGA offset), {alive:.1%} alive at step "
+        f"{args.episode_length}, {state['evaluations']} evaluations in {state['elapsed_s']:.0f} s"
     )
     return 0
 
@@ -145,7 +152,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_read_options(conv)
     conv.set_defaults(func=cmd_convert)
 
-    gen = asub.add_parser("generate", help="make a real archive with MAP-Elites (Iso+LineDD) on Brax")
+    gen = asub.add_parser("generate", help="make a real archive on Brax (MAP-Elites Iso+LineDD, or CMA-MAE)")
     gen.add_argument("--env", default="walker2d")
     gen.add_argument("--grid", type=int, nargs="+", default=[25, 25], help="cells per measure")
     gen.add_argument("--iterations", type=int, default=100)
@@ -154,8 +161,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--episode-length", type=int, default=250)
     gen.add_argument("--backend", default="spring")
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--iso-sigma", type=float, default=0.005)
-    gen.add_argument("--line-sigma", type=float, default=0.05)
+    gen.add_argument("--algorithm", choices=["iso_line", "cma_mae"], default="iso_line",
+                     help="MAP-Elites with Iso+LineDD, or CMA-MAE with a scalable ES")
+    gen.add_argument("--iso-sigma", type=float, default=0.005, help="iso_line: isotropic mutation")
+    gen.add_argument("--line-sigma", type=float, default=0.05, help="iso_line: line mutation")
+    gen.add_argument("--es", choices=["sep_cma_es", "lm_ma_es", "openai_es"], default="sep_cma_es",
+                     help="cma_mae: the evolution strategy")
+    gen.add_argument("--sigma0", type=float, default=0.02, help="cma_mae: the ES's initial step size")
+    gen.add_argument("--num-emitters", type=int, default=2, help="cma_mae: emitters sharing the batch")
+    gen.add_argument("--learning-rate", type=float, default=0.01, help="cma_mae: archive threshold learning rate")
+    gen.add_argument("--threshold-min", type=float, default=0.0, help="cma_mae: the archive's lowest threshold")
     gen.add_argument("--checkpoint-every", type=int, default=25, help="iterations between checkpoints")
     gen.add_argument("--out", required=True)
     gen.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")

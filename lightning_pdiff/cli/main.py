@@ -11,18 +11,24 @@ import sys
 from collections.abc import Sequence
 
 from lightning_pdiff.archive import ArchiveError
+from lightning_pdiff.platform import EnvBuildError
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 
 def build_tool_parser() -> argparse.ArgumentParser:
-    from lightning_pdiff.cli import archive, evaluate, quickstart, sample
+    from lightning_pdiff import __version__
+    from lightning_pdiff.cli import archive, doctor, evaluate, quickstart, sample
+    from lightning_pdiff.platform import package_versions
 
     parser = argparse.ArgumentParser(
         prog="pdiff",
         description="Distil QD archives into generative models. Training: pdiff fit --config conf/...",
     )
+    versions = ", ".join(f"{k} {v or '-'}" for k, v in package_versions().items())
+    parser.add_argument("--version", action="version", version=f"lightning_pdiff {__version__} ({versions})")
     sub = parser.add_subparsers(dest="command", required=True)
+    doctor.register(sub)
     archive.register(sub)
     evaluate.register(sub)
     sample.register(sub)
@@ -35,23 +41,30 @@ def run_tool(argv: Sequence[str]) -> int:
     args = parser.parse_args(list(argv))
     try:
         return int(args.func(args) or 0)
-    except (ArchiveError, FileExistsError, FileNotFoundError, ValueError) as e:
+    except (ArchiveError, FileExistsError, FileNotFoundError, ValueError, EnvBuildError) as e:
         print(f"pdiff: error: {e}", file=sys.stderr)
         return 2
 
 
-def run_lightning(argv: Sequence[str] | None) -> None:
+def run_lightning(argv: Sequence[str] | None) -> int:
     """``None``: LightningCLI reads ``sys.argv`` itself (passing it too makes Lightning warn)."""
     from lightning_pdiff.cli.lightning import build_cli
 
-    build_cli(None if argv is None else list(argv))
+    try:
+        build_cli(None if argv is None else list(argv))
+    except EnvBuildError as e:
+        print(f"pdiff: error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def main(args: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if args is None else args)
     if argv and argv[0] in LIGHTNING_COMMANDS:
-        run_lightning(None if args is None else argv)
-        return 0
+        code = run_lightning(None if args is None else argv)
+        if args is None and code:
+            sys.exit(code)
+        return code
     code = run_tool(argv)
     if args is None:
         sys.exit(code)

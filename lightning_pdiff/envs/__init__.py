@@ -2,22 +2,26 @@
 
 from lightning_pdiff.envs.locomotion import (
     ENV_SPECS,
+    EnvBuildError,
     LocomotionEnv,
     LocomotionEnvSpec,
     check_archive_fits,
     check_backend,
     foot_contact,
     get_env_spec,
+    import_brax_envs,
     make_env,
 )
 
 __all__ = [
     "ENV_SPECS",
+    "EnvBuildError",
     "LocomotionEnv",
     "LocomotionEnvSpec",
     "check_archive_fits",
     "check_backend",
     "foot_contact",
     "get_env_spec",
+    "import_brax_envs",
     "make_env",
 ]

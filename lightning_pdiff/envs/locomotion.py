@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP, Archive, ArchiveError
+from lightning_pdiff.platform import EnvBuildError, install_hint
 
 #: Brax pipelines whose state has a ``Contact`` with ``link_idx``/``dist`` that the feet measure can read.
 CONTACT_BACKENDS: tuple[str, ...] = ("spring", "generalized", "positional")
@@ -108,6 +109,34 @@ def check_backend(backend: str, allow_contactless: bool = False) -> None:
         )
 
 
+#: Lines that mujoco-mjx prints to stdout on import when its optional GPU backend (warp) is absent.
+_EXPECTED_IMPORT_NOISE = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def import_brax_envs() -> Any:
+    """``brax.envs``, imported without mujoco-mjx's "Failed to import warp" lines (warp is an optional GPU
+    backend that the spring and generalized pipelines never use). Anything else it prints is passed on.
+
+    Raises:
+        EnvBuildError: brax (or mujoco, jax under it) cannot be imported; the message names the versions.
+    """
+    import contextlib
+    import io
+    import sys
+
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured):
+            from brax import envs as brax_envs
+    except Exception as e:  # noqa: BLE001 - any import failure here is an install problem
+        raise EnvBuildError(install_hint(f"importing brax failed ({type(e).__name__}: {e})")) from e
+    finally:
+        rest = [ln for ln in captured.getvalue().splitlines() if not ln.startswith(_EXPECTED_IMPORT_NOISE)]
+        if rest:
+            print("\n".join(rest), file=sys.stdout)
+    return brax_envs
+
+
 def foot_contact(pipeline_state: Any, feet: tuple[int, ...]) -> jax.Array:
     """Which feet touch something in a Brax pipeline state.
 
@@ -147,7 +176,7 @@ class LocomotionEnv:
         **brax_kwargs: Any,
     ) -> None:
         # Imported here so importing this module (e.g. for ENV_SPECS) does not load Brax's physics stack.
-        from brax import envs as brax_envs
+        brax_envs = import_brax_envs()
 
         self.spec = get_env_spec(name)
         check_backend(backend, allow_contactless)
@@ -159,9 +188,16 @@ class LocomotionEnv:
             # Brax's notice that it is unmaintained, raised on every env build; REFERENCE section 3 explains the
             # choice of Brax, so repeating it in every run and test only hides other warnings.
             warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
-            self.brax_env = brax_envs.get_environment(name, backend=backend, debug=True, **brax_kwargs)
-        # Shapes only: Brax's own `observation_size` runs an eager, op-by-op reset that takes ~20 s on CPU.
-        self._state_shape = jax.eval_shape(self.brax_env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+            try:
+                self.brax_env = brax_envs.get_environment(name, backend=backend, debug=True, **brax_kwargs)
+                # Shapes only: Brax's own `observation_size` runs an eager, op-by-op reset (~20 s on CPU).
+                self._state_shape = jax.eval_shape(self.brax_env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+            except TypeError:
+                raise  # a bad keyword argument of the caller's, not an install problem
+            except Exception as e:  # noqa: BLE001 - e.g. mujoco 4.1's MjModel without geom_solmix
+                raise EnvBuildError(
+                    install_hint(f"brax could not build {name} ({backend}): {type(e).__name__}: {e}")
+                ) from e
 
     @property
     def name(self) -> str:

@@ -53,6 +53,9 @@ CACHE_ENV_VAR = "PDIFF_JAX_CACHE"
 # is for heavier envs (not measured).
 _STATE_BYTES_FACTOR = 16
 
+#: Steps per block of an early-stopping rollout: the loop checks "is any episode alive?" once per block.
+EARLY_STOP_BLOCK = 50
+
 _cache_lock = threading.Lock()
 _cache_configured = False
 _ENVS: dict[tuple[str, str, bool], LocomotionEnv] = {}
@@ -105,6 +108,7 @@ class _RolloutKey:
     spec: PolicySpec
     deterministic: bool
     allow_contactless: bool
+    stop_block: int | None = None
 
 
 @dataclasses.dataclass
@@ -215,9 +219,43 @@ def mlp_mean_action(layers: list[tuple[jax.Array, jax.Array]], activation: str, 
     return h
 
 
+def _run_until_done(step: Callable[..., Any], init: dict[str, Any], episode_length: int,
+                    block: int) -> dict[str, Any]:
+    """``lax.scan(step, init, arange(episode_length))``, but in blocks of ``block`` steps that stop once the
+    episode is done.
+
+    Under ``vmap`` the loop runs while *any* episode of the batch is alive: a compiled call costs as many steps as
+    its longest-lived episode, not ``episode_length``. Steps after ``done`` add exactly zero in ``step`` (the
+    ``alive`` mask), so stopping early changes no result. Steps past ``episode_length`` in the last block are
+    masked the same way, by clearing ``alive`` for them.
+    """
+    n_blocks = -(-episode_length // block)
+
+    def masked_step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
+        c = dict(c, alive=c["alive"] & (t < episode_length))
+        return step(c, t)
+
+    def body(carry: tuple[jax.Array, dict[str, Any]]) -> tuple[jax.Array, dict[str, Any]]:
+        i, c = carry
+        ts = i * block + jnp.arange(block, dtype=jnp.uint32)
+        c, _ = jax.lax.scan(masked_step if n_blocks * block != episode_length else step, c, ts)
+        return i + 1, c
+
+    def cond(carry: tuple[jax.Array, dict[str, Any]]) -> jax.Array:
+        i, c = carry
+        return (i < n_blocks) & c["alive"]
+
+    _, final = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.uint32), init))
+    return final
+
+
 def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, episode_length: int,
-                   deterministic: bool) -> Callable[..., Any]:
-    """The un-jitted batched rollout ``(params (B,P), mean (B,o), var (B,o), seeds (B,) uint32) -> dict``."""
+                   deterministic: bool, stop_block: int | None = None) -> Callable[..., Any]:
+    """The un-jitted batched rollout ``(params (B,P), mean (B,o), var (B,o), seeds (B,) uint32) -> dict``.
+
+    ``stop_block``: step in blocks of that many steps and stop once every episode of the batch is done
+    (:func:`_run_until_done`); ``None`` scans all ``episode_length`` steps.
+    """
     k = env.measure_dim
 
     def one_policy(flat: jax.Array, mean: jax.Array, var: jax.Array, seed: jax.Array) -> dict[str, jax.Array]:
@@ -268,7 +306,10 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
                     x_end=jnp.where(alive, nxt.pipeline_state.x.pos[0, 0], c["x_end"]),
                 ), None
 
-            final, _ = jax.lax.scan(step, init, jnp.arange(episode_length, dtype=jnp.uint32))
+            if stop_block is None:
+                final, _ = jax.lax.scan(step, init, jnp.arange(episode_length, dtype=jnp.uint32))
+            else:
+                final = _run_until_done(step, init, episode_length, stop_block)
             final.pop("state")
             final.pop("alive")
             final["forward_distance"] = final.pop("x_end") - final.pop("x_start")
@@ -285,7 +326,8 @@ def _compiled_rollout(key: _RolloutKey) -> Callable[..., Any]:
     if fn is None:
         setup_compilation_cache()
         env = shared_env(key.env, key.backend, key.allow_contactless)
-        rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic)
+        rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic,
+                                 key.stop_block)
         b, o = key.chunk, key.spec.obs_dim
         shapes = (
             jax.ShapeDtypeStruct((b, key.spec.num_params), jnp.float32),
@@ -362,6 +404,9 @@ class Evaluator:
         memory_budget_mb: Memory one compiled call may use; bounds the chunk size.
         chunk_size: Policies per compiled call, overriding the budget-based choice.
         allow_contactless: Accept the ``positional`` backend (measures will be ~0).
+        early_stop: Step in blocks of :data:`EARLY_STOP_BLOCK` and stop a compiled chunk once every episode in it
+            is done, so a batch costs as many steps as its longest-lived episode, not ``episode_length``. The
+            results are those of the full-length rollout (steps after ``done`` add nothing either way).
 
     Raises:
         ValueError: when the env's observation/action sizes differ from ``spec``, or the backend is refused.
@@ -379,6 +424,7 @@ class Evaluator:
         memory_budget_mb: float = 1024.0,
         chunk_size: int | None = None,
         allow_contactless: bool = False,
+        early_stop: bool = True,
     ) -> None:
         if num_policies <= 0 or num_episodes <= 0 or episode_length <= 0:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
@@ -397,7 +443,8 @@ class Evaluator:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
         self.chunk_size = int(chunk_size)
         self._key = _RolloutKey(env, backend, self.chunk_size, self.num_episodes, self.episode_length, spec,
-                                self.deterministic, allow_contactless)
+                                self.deterministic, allow_contactless,
+                                EARLY_STOP_BLOCK if early_stop else None)
 
     @property
     def measure_dim(self) -> int:

@@ -1,13 +1,22 @@
-"""A MAP-Elites archive generator on current Brax: pyribs (GridArchive + IsoLineEmitter + Scheduler) asks for
-candidate policies, the jitted :class:`~lightning_pdiff.evaluation.evaluator.Evaluator` scores them.
+"""A QD archive generator on current Brax: pyribs asks for candidate policies, the jitted
+:class:`~lightning_pdiff.evaluation.evaluator.Evaluator` scores them.
+
+Two algorithms (``algorithm``):
+
+- ``iso_line``: MAP-Elites with Iso+LineDD (``GridArchive`` + ``IsoLineEmitter``); the first batch is
+  PPGA-initialised actors (orthogonal weights, last layer gain 0.01), after that mutations of elites.
+- ``cma_mae``: CMA-MAE with a scalable evolution strategy (Tjanaka et al., "Training Diverse High-Dimensional
+  Controllers by Scaling CMA-MAE"): ``num_emitters`` ``EvolutionStrategyEmitter`` s (``es``: ``sep_cma_es``,
+  ``lm_ma_es`` or ``openai_es``; improvement ranking, restarts) on an archive with soft thresholds
+  (``learning_rate``, ``threshold_min``); the elites come from a plain result archive. The ES starts from one
+  PPGA-initialised actor.
 
 Choices that define the archive (all recorded in its metadata):
 
-- Policies have PPGA's layout (2x128 tanh MLP + ``actor_logstd``); the first batch is PPGA-initialised actors
-  (orthogonal weights, last layer gain 0.01), after that Iso+LineDD mutations of elites.
+- Policies have PPGA's layout (2x128 tanh MLP + ``actor_logstd``).
 - Each candidate is scored by the mean over ``episodes`` episodes from distinct reset keys, deterministic mean
-  action. Elites picked on a single episode are mostly lucky (REFERENCE section 8); averaging several makes
-  the archive reproducible. The seed an elite was evaluated with is stored per elite (``extras["eval_seed"]``),
+  action. Elites picked on a single episode are mostly lucky (a single-episode walker2d archive kept 86% of its
+  reward on fresh episodes); averaging several makes the archive reproducible. The seed an elite was evaluated with is stored per elite (``extras["eval_seed"]``),
   so re-evaluating it with the same episodes gives back its stored objective and measures.
 - Observation normaliser: one running mean/variance over every observation seen so far (the way PPGA's
   running ``obs_rms`` accumulates). Candidates of iteration ``t`` are evaluated with the statistics as they stood
@@ -17,7 +26,14 @@ Choices that define the archive (all recorded in its metadata):
 - Checkpoints (every ``checkpoint_every`` iterations, and at the end) are native archives holding the elites plus
   the generator's state (iteration, normaliser, counters); ``resume=True`` continues from one. The random
   stream after a resume is reseeded from ``(seed, iteration)``, so a resumed run is as valid as, but not
-  bit-identical to, an uninterrupted one.
+  bit-identical to, an uninterrupted one. For ``cma_mae`` the ES states are not saved: a resumed run restarts
+  its emitters from the best elite, and the soft thresholds are rebuilt by inserting the elites once.
+- Rollouts stop once every episode of a batch is done (``Evaluator(early_stop=True)``), so long episodes cost
+  what the policies survive, not the horizon.
+- ``metadata["history"]`` has one row per checkpoint (evaluations, coverage, QD score, mean objective, share of
+  elites alive at the last step, seconds), the figures to compare algorithms at equal evaluation budgets;
+  ``metadata["platform"]`` the package versions and CPU the elites were evaluated on (replays are bit-exact
+  only on the same platform).
 """
 
 from __future__ import annotations
@@ -50,8 +66,16 @@ class GeneratorConfig:
     episode_length: int = 250
     backend: str = "spring"
     seed: int = 0
+    algorithm: Literal["iso_line", "cma_mae"] = "iso_line"
     iso_sigma: float = 0.005
     line_sigma: float = 0.05
+    #: CMA-MAE settings (``algorithm="cma_mae"``): the ES, its initial step size, how many emitters share the
+    #: batch, the archive's threshold learning rate and its floor (an objective every policy beats).
+    es: Literal["sep_cma_es", "lm_ma_es", "openai_es"] = "sep_cma_es"
+    sigma0: float = 0.02
+    num_emitters: int = 2
+    learning_rate: float = 0.01
+    threshold_min: float = 0.0
     hidden_sizes: tuple[int, ...] = (128, 128)
     checkpoint_every: int = 25
     #: Storage dtype of the written archive. With ``float16`` every candidate is rounded to float16 *before* it
@@ -59,10 +83,23 @@ class GeneratorConfig:
     #: (elites are fragile: a relative change of 5e-4, float16's precision, moves many out of their cell).
     param_dtype: Literal["float32", "float16"] = "float32"
 
+    def __post_init__(self) -> None:
+        if self.iterations < 1:
+            raise ValueError(f"--iterations must be at least 1, got {self.iterations}")
+        if self.batch_size < 1 or self.episodes < 1 or self.episode_length < 1:
+            raise ValueError("--batch-size, --episodes and --episode-length must be positive")
+        if self.algorithm == "cma_mae" and (self.num_emitters < 1 or self.batch_size % self.num_emitters):
+            raise ValueError(
+                f"--batch-size {self.batch_size} must be a positive multiple of --num-emitters {self.num_emitters}"
+            )
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["grid_dims"] = list(self.grid_dims)
         d["hidden_sizes"] = list(self.hidden_sizes)
+        if self.algorithm == "iso_line":  # the CMA-MAE settings do not apply; keep older checkpoints resumable
+            for k in ("algorithm", "es", "sigma0", "num_emitters", "learning_rate", "threshold_min"):
+                d.pop(k)
         return d
 
 
@@ -144,8 +181,13 @@ class ArchiveGenerator:
         self.config = config
         self.out = Path(out)
         self.checkpoint_path = self.out.with_name(self.out.name.removesuffix(".safetensors") + ".ckpt.safetensors")
-        if self.out.exists() and not overwrite:
-            raise FileExistsError(f"{self.out}: already exists (pass --overwrite to replace it)")
+        resuming = resume and self.checkpoint_path.exists()
+        # A resumed run replaces the archive it is continuing; anything else needs --overwrite. Without its
+        # checkpoint, --resume would start over and replace a finished archive, so that is refused too.
+        if self.out.exists() and not overwrite and not resuming:
+            extra = f" and its checkpoint {self.checkpoint_path} is missing, so --resume cannot continue it" \
+                if resume else ""
+            raise FileExistsError(f"{self.out}: already exists{extra} (pass --overwrite to replace it)")
         self.progress = progress
         env_spec = get_env_spec(config.env)
         if len(config.grid_dims) != env_spec.measure_dim:
@@ -162,43 +204,65 @@ class ArchiveGenerator:
         self.iteration = 0
         self.evaluations = 0
         self.elapsed = 0.0
-        self._build_pyribs(seed=config.seed, initial=initial_policies(self.spec, config.batch_size, config.seed))
-        if resume and self.checkpoint_path.exists():
+        self.history: list[dict[str, float]] = []
+        n_init = config.batch_size if config.algorithm == "iso_line" else 1
+        self._build_pyribs(seed=config.seed, initial=initial_policies(self.spec, n_init, config.seed))
+        if resuming:
             self._restore(self.checkpoint_path)
         elif resume:
             log.warning("no checkpoint at %s: starting a new run", self.checkpoint_path)
 
     # ------------------------------------------------------------------ pyribs objects
     def _build_pyribs(self, seed: int, initial: np.ndarray | None) -> None:
+        """The archives (once) and a fresh scheduler. ``initial``: the first solutions (``None`` on resume)."""
         from ribs.archives import GridArchive
-        from ribs.emitters import IsoLineEmitter
+        from ribs.emitters import EvolutionStrategyEmitter, IsoLineEmitter
         from ribs.schedulers import Scheduler
 
+        cfg = self.config
         obs = self.spec.obs_dim
-        if not hasattr(self, "archive"):
-            self.archive = GridArchive(
-                solution_dim=self.spec.num_params,
-                dims=self.grid.dims,
-                ranges=self.grid.ranges,
-                seed=seed,
+
+        def grid_archive(**kwargs: Any) -> GridArchive:
+            return GridArchive(
+                solution_dim=self.spec.num_params, dims=self.grid.dims, ranges=self.grid.ranges, seed=seed,
                 solution_dtype=np.float32,
                 extra_fields={
                     "obs_mean": ((obs,), np.float32),
                     "obs_var": ((obs,), np.float32),
                     "traj_length": ((), np.int32),
+                    "min_length": ((), np.int32),
                     "eval_seed": ((), np.int64),
                 },
+                **kwargs,
             )
-        emitter = IsoLineEmitter(
-            self.archive,
-            iso_sigma=self.config.iso_sigma,
-            line_sigma=self.config.line_sigma,
-            x0=None if initial is not None else np.zeros(self.spec.num_params),
-            initial_solutions=initial,
-            batch_size=self.config.batch_size,
-            seed=seed,
-        )
-        self.scheduler = Scheduler(self.archive, [emitter])
+
+        if not hasattr(self, "archive"):
+            #: The elites (what is written out).
+            self.archive = grid_archive()
+            #: What the emitters rank against: the elites themselves, or CMA-MAE's soft-threshold archive.
+            self.search_archive = self.archive if cfg.algorithm == "iso_line" else grid_archive(
+                learning_rate=cfg.learning_rate, threshold_min=cfg.threshold_min)
+        if cfg.algorithm == "iso_line":
+            emitters = [IsoLineEmitter(
+                self.archive, iso_sigma=cfg.iso_sigma, line_sigma=cfg.line_sigma,
+                x0=None if initial is not None else np.zeros(self.spec.num_params),
+                initial_solutions=initial, batch_size=cfg.batch_size, seed=seed,
+            )]
+            self.scheduler = Scheduler(self.archive, emitters)
+            return
+        x0 = initial[0] if initial is not None else self._best_elite()
+        emitters = [
+            EvolutionStrategyEmitter(
+                self.search_archive, x0=x0, sigma0=cfg.sigma0, ranker="imp", es=cfg.es, selection_rule="mu",
+                restart_rule="basic", batch_size=cfg.batch_size // cfg.num_emitters, seed=seed + i,
+            )
+            for i in range(cfg.num_emitters)
+        ]
+        self.scheduler = Scheduler(self.search_archive, emitters, result_archive=self.archive)
+
+    def _best_elite(self) -> np.ndarray:
+        d = self.archive.data(["solution", "objective"])
+        return np.asarray(d["solution"][int(np.argmax(d["objective"]))], dtype=np.float64)
 
     def _restore(self, path: Path) -> None:
         ckpt = load_archive(path, mmap=False)
@@ -209,15 +273,20 @@ class ArchiveGenerator:
         wanted = {k: v for k, v in self.config.to_dict().items() if k not in free}
         if state is None or saved != wanted:
             raise ArchiveError(f"{path}: checkpoint was made with different settings; refusing to resume from it")
-        self.archive.add(
-            ckpt.params, ckpt.objectives, ckpt.measures,
+        fields = dict(
             obs_mean=ckpt.obs_mean, obs_var=ckpt.obs_var, traj_length=ckpt.traj_lengths,
+            # Checkpoints from before min_length was recorded: the mean length is the best estimate.
+            min_length=ckpt.extras.get("min_length", ckpt.traj_lengths),
             eval_seed=ckpt.extras["eval_seed"],
         )
+        self.archive.add(ckpt.params, ckpt.objectives, ckpt.measures, **fields)
+        if self.search_archive is not self.archive:
+            self.search_archive.add(ckpt.params, ckpt.objectives, ckpt.measures, **fields)
         self.iteration = int(state["iteration"])
         self.evaluations = int(state["evaluations"])
         self.elapsed = float(state["elapsed_s"])
         self.obs_stats.load(state["obs_stats"])
+        self.history = list(ckpt.metadata.get("history") or [])
         # The archive is non-empty now, so the emitter mutates elites; reseed its stream for this point.
         self._build_pyribs(seed=self.config.seed + 1_000 * self.iteration, initial=None)
         log.info("resumed %s at iteration %d with %d elites", path, self.iteration, len(ckpt))
@@ -244,6 +313,7 @@ class ArchiveGenerator:
             obs_mean=np.array(mean),
             obs_var=np.array(var),
             traj_length=np.rint(res.episode_lengths.mean(1)).astype(np.int32),
+            min_length=res.episode_lengths.min(1).astype(np.int32),
             eval_seed=np.full(b, seed, dtype=np.int64),
         )
         self.obs_stats.update(res.obs_count, res.obs_sum, res.obs_sumsq)
@@ -262,16 +332,34 @@ class ArchiveGenerator:
         while self.iteration < cfg.iterations:
             self.step()
             self.elapsed = time.perf_counter() - t0
-            stats = self.archive.stats
+            row = self.stats()
             bar.update(1)
-            bar.set_postfix(coverage=f"{stats.coverage:.3f}", qd=f"{self.qd_score():.4g}",
-                            best=f"{stats.obj_max if stats.obj_max is not None else float('nan'):.1f}")
+            bar.set_postfix(elites=row["elites"], coverage=f"{row['coverage']:.3f}", qd=f"{row['qd_score']:.4g}",
+                            alive=f"{row['alive_share']:.2f}", best=f"{row['objective_max']:.1f}")
             if cfg.checkpoint_every and self.iteration % cfg.checkpoint_every == 0:
+                self.history.append(row)
                 self.save(self.checkpoint_path, overwrite=True)
         bar.close()
+        if not self.history or self.history[-1]["iteration"] != self.iteration:
+            self.history.append(self.stats())
         self.save(self.checkpoint_path, overwrite=True)
         final = self.save(self.out, overwrite=True, param_dtype=cfg.param_dtype)
         return final
+
+    def stats(self) -> dict[str, float]:
+        """The run's figures now: evaluations, elites, coverage, QD score (PPGA offset), mean / max objective,
+        share of elites whose every episode lasted ``episode_length`` steps, seconds."""
+        row = {"iteration": self.iteration, "evaluations": self.evaluations, "elapsed_s": round(self.elapsed, 1),
+               "elites": 0, "coverage": 0.0, "qd_score": 0.0, "objective_mean": float("nan"),
+               "objective_max": float("nan"), "alive_share": 0.0}
+        if self.archive.empty:
+            return row
+        d = self.archive.data(["objective", "min_length"])
+        obj = d["objective"].astype(np.float64)
+        row.update(elites=int(len(obj)), coverage=float(self.archive.stats.coverage), qd_score=self.qd_score(),
+                   objective_mean=float(obj.mean()), objective_max=float(obj.max()),
+                   alive_share=float(np.mean(d["min_length"] >= self.config.episode_length)))
+        return row
 
     def qd_score(self) -> float:
         """PPGA-convention QD score of the current archive (objective + per-step offset x trajectory length)."""
@@ -291,6 +379,10 @@ class ArchiveGenerator:
         def pick(name: str) -> np.ndarray:
             return np.asarray(d[name])[keep][order]
 
+        from lightning_pdiff.platform import platform_info
+
+        algorithm = ("MAP-Elites (pyribs GridArchive + IsoLineEmitter, Iso+LineDD)" if self.config.algorithm ==
+                     "iso_line" else f"CMA-MAE (pyribs EvolutionStrategyEmitter, {self.config.es})")
         return Archive(
             params=pick("solution").astype(np.float32),
             measures=pick("measures").astype(np.float32),
@@ -301,9 +393,11 @@ class ArchiveGenerator:
             grid=self.grid,
             env=EnvInfo(self.config.env, self.config.backend, self.config.episode_length),
             traj_lengths=pick("traj_length").astype(np.int32),
-            extras={"eval_seed": pick("eval_seed").astype(np.int64)},
+            extras={"eval_seed": pick("eval_seed").astype(np.int64), "min_length": pick("min_length")},
             metadata={
-                "generator": "lightning_pdiff MAP-Elites (pyribs GridArchive + IsoLineEmitter, Iso+LineDD)",
+                "generator": f"lightning_pdiff {algorithm}",
+                "platform": platform_info(),
+                "history": self.history,
                 "generator_config": self.config.to_dict(),
                 "generator_state": {
                     "iteration": self.iteration,
@@ -341,5 +435,5 @@ def generate(
 ) -> Archive:
     """Run MAP-Elites with :class:`GeneratorConfig` settings and write the archive to ``out``."""
     cfg = GeneratorConfig(env=env, grid_dims=tuple(grid_dims), **kwargs)
-    gen = ArchiveGenerator(cfg, out, resume=resume, overwrite=overwrite or resume, progress=progress)
+    gen = ArchiveGenerator(cfg, out, resume=resume, overwrite=overwrite, progress=progress)
     return gen.run()

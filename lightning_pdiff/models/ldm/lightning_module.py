@@ -11,6 +11,7 @@ from __future__ import annotations
 import inspect
 
 import contextlib
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Literal
 
@@ -211,6 +212,15 @@ class LatentDiffusionModule(L.LightningModule):
         self.vae.eval()  # frozen: BatchNorm statistics must not move
         return self
 
+    def on_fit_start(self) -> None:
+        # Lightning warns about every module in eval mode when training starts; the frozen VAE is meant to be.
+        # Only that exact count is silenced, so any other module left in eval mode is still reported.
+        n = sum(1 for _ in self.vae.modules())
+        warnings.filterwarnings(
+            "ignore", message=rf"Found {n} module\(s\) in eval mode at the start of training"
+        )
+        self.prepare_latents(self.trainer.datamodule)
+
     # ------------------------------------------------------------------ latents
     def _check_data(self, datamodule: Any) -> ArchiveDataModule:
         if not isinstance(datamodule, ArchiveDataModule):
@@ -279,9 +289,6 @@ class LatentDiffusionModule(L.LightningModule):
                 )
             self.latent_scale.fill_(1.0 / std)
         self._latent_cache = cache
-
-    def on_fit_start(self) -> None:
-        self.prepare_latents(self.trainer.datamodule)
 
     def batch_latents(self, batch: Batch) -> torch.Tensor:
         """Scaled posterior-mean latents ``(B, C, H, W)`` of a batch's elites."""

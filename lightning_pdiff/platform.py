@@ -1,0 +1,83 @@
+"""What a result depends on besides its inputs: package versions and the host CPU.
+
+Brax rollouts on CPU are bit-exact only on the same CPU and the same versions (XLA compiles for the host's
+vector extensions, and the versions decide the physics constants). The archive generator records
+:func:`platform_info` in every archive it writes, so a replay can tell "same platform: expect equality" from
+"other platform: expect a tolerance". ``pdiff doctor`` prints the same facts.
+"""
+
+from __future__ import annotations
+
+import platform
+from importlib import metadata
+from typing import Any
+
+#: The distributions whose versions decide what a run computes (rollouts, training, text encoders).
+KEY_PACKAGES: tuple[str, ...] = (
+    "torch", "lightning", "jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "ribs", "transformers", "numpy",
+)
+
+#: CPU flags that change what XLA emits for the rollouts (vector widths, FMA).
+_VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "asimd", "sve")
+
+
+class EnvBuildError(RuntimeError):
+    """Brax could not build an env: almost always an untested version of brax, mujoco or jax."""
+
+
+def install_hint(problem: str) -> str:
+    """``problem`` with the installed rollout versions and the fix, as one line."""
+    v = package_versions(("brax", "mujoco", "mujoco-mjx", "jax", "jaxlib"))
+    versions = ", ".join(f"{k} {v[k] or 'missing'}" for k in v)
+    return (f"{problem}; installed: {versions}. These are not the tested versions: `bash scripts/setup.sh` "
+            "installs the locked set (requirements.lock), and `pdiff doctor` checks an install")
+
+
+def package_versions(names: tuple[str, ...] = KEY_PACKAGES) -> dict[str, str | None]:
+    """Installed version of each distribution (``None`` where it is not installed)."""
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def cpu_info() -> dict[str, Any]:
+    """CPU model and the vector extensions XLA can use (from ``/proc/cpuinfo`` on Linux)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model in ("", platform.machine(), platform.processor()):
+                    model = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    return {"machine": platform.machine(), "model": model,
+            "vector_flags": [f for f in _VECTOR_FLAGS if f in flags]}
+
+
+def platform_info() -> dict[str, Any]:
+    """The facts an archive records about where it was made: key package versions, Python, CPU."""
+    return {"packages": package_versions(), "python": platform.python_version(), "cpu": cpu_info()}
+
+
+def same_platform(recorded: dict[str, Any] | None, current: dict[str, Any] | None = None) -> bool:
+    """Whether ``recorded`` (an archive's ``metadata["platform"]``) names this machine's packages and CPU.
+
+    ``False`` when nothing was recorded: an archive without a record cannot promise bit-exact replay.
+    """
+    if not recorded:
+        return False
+    current = current or platform_info()
+    rollout_packages = ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "numpy")
+    same_packages = all(
+        recorded.get("packages", {}).get(p) == current["packages"].get(p) for p in rollout_packages
+    )
+    rc, cc = recorded.get("cpu", {}), current["cpu"]
+    return same_packages and rc.get("model") == cc["model"] and rc.get("vector_flags") == cc["vector_flags"]
