@@ -106,7 +106,7 @@ def main(args: Sequence[str] | None = None) -> float:
     def compile_eval() -> tuple[Any, float]:
         t0 = time.perf_counter()
         evaluator = ev_mod.Evaluator(ns.env, spec, num_policies=b, num_episodes=e, episode_length=t,
-                                     backend=ns.backend, deterministic=True)
+                                     backend=ns.backend, deterministic=True, early_stop=False)
         evaluator.compile()
         return evaluator, time.perf_counter() - t0
 
