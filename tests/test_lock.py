@@ -85,6 +85,6 @@ def test_the_lock_is_the_cpu_set_and_known_breakage_is_excluded(locked):
 
 def test_setup_and_ci_install_through_the_lock():
     setup = (ROOT / "scripts" / "setup.sh").read_text()
-    assert "--no-deps -r \"$LOCK\"" in setup and "LOCK=requirements.lock" in setup
+    assert "LOCK=requirements.lock" in setup and setup.count("--no-deps") >= 4 and "-r \"$LOCK\"" in setup
     ci = (ROOT / ".ci" / "run").read_text()
     assert "bash scripts/setup.sh" in ci and ".venv/bin/python -m pytest -q" in ci
