@@ -13,7 +13,7 @@ from lightning_pdiff.qd.generator import ArchiveGenerator, GeneratorConfig, Runn
 # One small shape for every test here, so the rollout compiles once.
 CFG = GeneratorConfig(
     env="walker2d", grid_dims=(10, 10), iterations=6, batch_size=8, episodes=2, episode_length=100,
-    seed=0, checkpoint_every=2, param_dtype="float16",
+    seed=0, checkpoint_every=2, param_dtype="float16", algorithm="iso_line",
 )
 
 
@@ -143,3 +143,16 @@ def test_cma_mae_runs_resumes_and_says_so(tmp_path):
     assert resumed.evaluations == 6 * 8 and len(final) >= len(archive)
     with pytest.raises(ValueError, match="multiple of --num-emitters"):
         dataclasses.replace(cfg, num_emitters=3)
+
+
+def test_survivors_only_keeps_just_the_policies_alive_at_the_end(tmp_path):
+    cfg = dataclasses.replace(CFG, algorithm="cma_mae", iterations=3, survivors_only=True)
+    gen = ArchiveGenerator(cfg, tmp_path / "s.safetensors", progress=False)
+    gen.run()
+    archive = load_archive(tmp_path / "s.safetensors")
+    assert len(archive) > 0 and (archive.extras["min_length"] == CFG.episode_length).all()
+    assert archive.metadata["history"][-1]["alive_share"] == 1.0
+    # The emitters saw every candidate, the fallen ones too.
+    assert len(gen.search_archive) >= len(gen.archive)
+    with pytest.raises(ValueError, match="needs --algorithm cma_mae"):
+        dataclasses.replace(CFG, survivors_only=True)

@@ -7,7 +7,14 @@ import math
 import pytest
 import torch
 
-from lightning_pdiff.diffusion import DDIMScheduler, DDPMScheduler, NoiseSchedule, make_betas, sample_loop
+from lightning_pdiff.diffusion import (
+    DDIMScheduler,
+    DDPMScheduler,
+    DPMSolverScheduler,
+    NoiseSchedule,
+    make_betas,
+    sample_loop,
+)
 
 
 def _cosine_alpha_bar(s: torch.Tensor, offset: float = 0.008) -> torch.Tensor:
@@ -195,3 +202,45 @@ def test_step_matches_the_closed_forms():
         if t == 0:  # the last DDPM step adds no noise
             torch.testing.assert_close(ddpm.step(out, t, x).prev_sample.double(), mean, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(ddpm.step(out, t, x).pred_original_sample.double(), x0, atol=1e-3, rtol=1e-4)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_dpm_solver_returns_a_point_mass_exactly(prediction_type):
+    target = torch.tensor([1.5, -0.5, 0.25, 2.0]).view(1, 4)
+    sched = DPMSolverScheduler(600, "cosine", prediction_type=prediction_type)
+    # float64: at step 599 alpha_bar is 7e-9, so an epsilon model's x_0 = (x - s * eps) / sqrt(alpha_bar)
+    # multiplies float32 rounding by 1e4.
+    target = target.double()
+    noise = torch.randn(16, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    for steps in (1, 5, 20):
+        out = sample_loop(sched, _oracle_point_mass(sched, target), noise, steps)
+        torch.testing.assert_close(out, target.expand(16, 4), atol=1e-3, rtol=0)
+
+
+def test_dpm_solver_timesteps_start_from_noise_and_end_clean():
+    sched = DPMSolverScheduler(600, "cosine")
+    for n in (1, 2, 5, 20, 100, 600):
+        sched.set_timesteps(n)
+        steps = sched.timesteps.tolist()
+        assert len(steps) == n and steps[0] == 599 and (n == 1 or steps[-1] == 0)
+        assert all(a > b for a, b in zip(steps, steps[1:]))
+        assert [row[0] for row in sched.multistep_plan()] == steps
+
+
+def test_dpm_solver_follows_the_ode_with_far_fewer_steps_than_ddim():
+    """Both integrate the same probability-flow ODE; from the same noise, 10 DPM-Solver++(2M) steps land closer
+    to the 600-step DDIM solution (the ODE solved finely) than 10 DDIM steps do, and match the target
+    distribution's spread (data N(0.7, 0.3^2), exact score)."""
+    mu, sigma = 0.7, 0.3
+    noise = torch.randn(20_000, 1, generator=torch.Generator().manual_seed(0))
+    ddim = DDIMScheduler(600, "cosine")
+    dpm = DPMSolverScheduler(600, "cosine")
+    fine = sample_loop(ddim, _oracle_gaussian(ddim, mu, sigma), noise, 600)
+    coarse_ddim = sample_loop(ddim, _oracle_gaussian(ddim, mu, sigma), noise, 10)
+    coarse_dpm = sample_loop(dpm, _oracle_gaussian(dpm, mu, sigma), noise, 10)
+    err_ddim = (coarse_ddim - fine).abs().mean().item()
+    err_dpm = (coarse_dpm - fine).abs().mean().item()
+    # Measured: mean absolute error to the fine solution 0.0082 against DDIM's 0.0496; std 0.312 (DDIM 0.245).
+    assert err_dpm < 0.3 * err_ddim, (err_dpm, err_ddim)
+    assert coarse_dpm.std().item() == pytest.approx(sigma, rel=0.06)
+    assert coarse_dpm.mean().item() == pytest.approx(mu, abs=0.01)

@@ -3,6 +3,7 @@
 from lightning_pdiff.diffusion.schedulers import (
     BetaSchedule,
     DDIMScheduler,
+    DPMSolverScheduler,
     DDPMScheduler,
     Denoiser,
     NoiseSchedule,
@@ -16,6 +17,7 @@ from lightning_pdiff.diffusion.schedulers import (
 __all__ = [
     "BetaSchedule",
     "DDIMScheduler",
+    "DPMSolverScheduler",
     "DDPMScheduler",
     "Denoiser",
     "NoiseSchedule",

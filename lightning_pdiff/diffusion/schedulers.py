@@ -194,10 +194,16 @@ class NoiseSchedule:
         x0, _ = self._split_prediction(model_output, sample, self._alpha_bars(timestep)[0])
         return SchedulerOutput(prev, x0)
 
-    def set_timesteps(self, num_inference_steps: int) -> None:
-        """Choose the steps a sampling loop visits: ``(n - 1) * k, ..., k, 0`` with ``k = T // n``, noisiest first.
+    #: Where the visited steps sit: ``"leading"`` ends at step 0 (the paper's DDIM), ``"trailing"`` starts at the
+    #: noisiest step ``T - 1``, which matters with few steps (pure noise is only ``x_t`` for ``t`` near ``T``).
+    timestep_spacing: Literal["leading", "trailing"] = "leading"
 
-        They land in ``self.timesteps`` (a ``(n,)`` long tensor); each ``step`` then moves ``k`` training steps.
+    def set_timesteps(self, num_inference_steps: int) -> None:
+        """Choose the steps a sampling loop visits, noisiest first, ``k = T // n`` apart: ``(n - 1) * k, ..., k,
+        0`` (leading spacing) or ``T - 1, ..., k - 1`` (trailing: the same grid shifted by ``k - 1``).
+
+        They land in ``self.timesteps`` (a ``(n,)`` long tensor); each ``step`` then moves ``k`` training steps,
+        the last one to the clean sample.
         """
         if not 1 <= num_inference_steps <= self.num_train_steps:
             raise ValueError(
@@ -205,6 +211,8 @@ class NoiseSchedule:
             )
         self.step_ratio = self.num_train_steps // num_inference_steps
         self.timesteps = torch.arange(num_inference_steps - 1, -1, -1) * self.step_ratio
+        if self.timestep_spacing == "trailing":
+            self.timesteps = self.timesteps + (self.step_ratio - 1)
 
     def _alpha_bars(self, timestep: int) -> tuple[float, float]:
         """``alpha_bar`` at ``timestep`` and at the step before it in the current sampling grid (1 past the end)."""
@@ -313,7 +321,75 @@ class DDIMScheduler(NoiseSchedule):
         return self._take_step(self.step_coefficients(t, eta), model_output, t, sample, generator)
 
 
-Sampler = DDPMScheduler | DDIMScheduler
+class DPMSolverScheduler(NoiseSchedule):
+    """DPM-Solver++(2M) (Lu et al., 2022): a deterministic second-order multistep solver of the diffusion ODE in
+    the data (clean-sample) parametrisation, so it suits every prediction type, ``"sample"`` models best.
+
+    With ``lambda = log(sqrt(ab) / sqrt(1 - ab))`` and ``h`` the step in ``lambda``, each step moves
+    ``x <- (sigma_next / sigma) * x + alpha_next * (1 - exp(-h)) * D``, where ``D`` extrapolates the last two
+    clean-sample estimates (``D = x_0`` on the first step, which is then DDIM's step, and on the last, which
+    lands on the clean sample). The visited steps are evenly spaced in ``lambda`` from ``T - 1`` to ``0``:
+    evenly spaced *steps* put one huge ``lambda`` jump at the start of a cosine schedule (``alpha_bar`` is 7e-9
+    at step 599 and 0.023 at step 540), which costs accuracy when there are few steps.
+    Arguments as :class:`NoiseSchedule`.
+    """
+
+    #: The noisy end of the log-SNR grid. Below it a cosine schedule's steps are all but pure noise
+    #: (``alpha_bar`` < 1e-4 at ``log-SNR < -4.6``); the first step still starts at ``T - 1``.
+    min_log_snr: float = -3.0
+
+    def set_timesteps(self, num_inference_steps: int) -> None:
+        """Visit ``n`` steps, noisiest (``T - 1``) first, the rest evenly spaced in log-SNR from
+        :attr:`min_log_snr` to step 0."""
+        if not 1 <= num_inference_steps <= self.num_train_steps:
+            raise ValueError(
+                f"num_inference_steps must be in [1, {self.num_train_steps}], got {num_inference_steps}"
+            )
+        ab = self.alphas_cumprod.double()
+        lam = 0.5 * torch.log(ab / (1.0 - ab))  # decreasing in t
+        lam_min = max(float(lam[-1]), self.min_log_snr)
+        targets = torch.linspace(lam_min, float(lam[0]), num_inference_steps, dtype=torch.float64)
+        targets[0] = float(lam[-1])  # always start from pure noise, at step T - 1
+        n = num_inference_steps
+        steps: list[int] = []
+        for i, target in enumerate(targets.tolist()):
+            t = int(torch.argmin((lam - target).abs()))
+            # Strictly decreasing, with room left for the steps still to come (where the log-SNR grid is finer
+            # than the schedule's, as near both ends with many steps, neighbouring steps are taken instead).
+            upper = steps[-1] - 1 if steps else self.num_train_steps - 1
+            steps.append(min(max(t, n - 1 - i), upper))
+        self.timesteps = torch.tensor(steps, dtype=torch.long)
+        self.step_ratio = max(1, self.num_train_steps // num_inference_steps)
+
+    def multistep_plan(self) -> list[tuple[int, float, float, float, float, float]]:
+        """Per visited step ``(t, p, q, a, b, c)``: ``x_0 = p * x + q * output`` and the next sample
+        ``a * x + b * x_0 + c * previous x_0`` (``c = 0`` on first-order steps)."""
+        steps = self.timesteps.tolist()
+        ab_all = self.alphas_cumprod.double()
+        plan = []
+        h_prev = None
+        for i, t in enumerate(steps):
+            ab_t = float(ab_all[t])
+            ab_next = float(ab_all[steps[i + 1]]) if i + 1 < len(steps) else 1.0
+            p, q, _, _ = self._prediction_coefficients(ab_t)
+            if ab_next >= 1.0:
+                plan.append((int(t), p, q, 0.0, 1.0, 0.0))  # the last step: the clean-sample estimate itself
+                continue
+            lam_t = 0.5 * math.log(ab_t / (1.0 - ab_t))
+            lam_next = 0.5 * math.log(ab_next / (1.0 - ab_next))
+            h = lam_next - lam_t
+            a = math.sqrt((1.0 - ab_next) / (1.0 - ab_t))
+            b = math.sqrt(ab_next) * (1.0 - math.exp(-h))
+            if h_prev is None:
+                plan.append((int(t), p, q, a, b, 0.0))
+            else:
+                r = h_prev / h
+                plan.append((int(t), p, q, a, b * (1.0 + 0.5 / r), -b * 0.5 / r))
+            h_prev = h
+        return plan
+
+
+Sampler = DDPMScheduler | DDIMScheduler | DPMSolverScheduler
 
 
 def sample_loop(
@@ -336,6 +412,8 @@ def sample_loop(
         ``(B, ...)`` samples ``x_0``.
     """
     scheduler.set_timesteps(num_inference_steps)
+    if isinstance(scheduler, DPMSolverScheduler):
+        return _multistep_loop(scheduler, denoiser, noise)
     # Everything but the denoiser call is fixed before the loop: each step is then two tensor ops (and a draw of
     # noise for stochastic samplers), with the per-step coefficients of ``scheduler.step``.
     plan = [
@@ -348,4 +426,18 @@ def sample_loop(
         x = torch.mul(x, c_sample).add_(out, alpha=c_out)
         if std > 0:
             x.add_(_randn_like(x, generator), alpha=std)
+    return x
+
+
+def _multistep_loop(scheduler: DPMSolverScheduler, denoiser: Denoiser, noise: torch.Tensor) -> torch.Tensor:
+    """:func:`sample_loop` for :class:`DPMSolverScheduler` (its timesteps already set)."""
+    x, x0_prev = noise, None
+    b = noise.shape[0]
+    for t, p, q, a, c_x0, c_prev in scheduler.multistep_plan():
+        out = denoiser(x, torch.full((b,), t, dtype=torch.long, device=noise.device))
+        x0 = torch.mul(x, p).add_(out, alpha=q) if p else out * q
+        x = torch.mul(x, a).add_(x0, alpha=c_x0) if a else x0 * c_x0
+        if c_prev and x0_prev is not None:
+            x.add_(x0_prev, alpha=c_prev)
+        x0_prev = x0
     return x

@@ -66,7 +66,9 @@ class GeneratorConfig:
     episode_length: int = 250
     backend: str = "spring"
     seed: int = 0
-    algorithm: Literal["iso_line", "cma_mae"] = "iso_line"
+    #: CMA-MAE is the default: on walker2d with 1000-step episodes and the same 10,048 evaluations it reached
+    #: 2.3x the QD score of Iso+LineDD, 905 against 762 elites, and 68% against 14% of elites alive at the end.
+    algorithm: Literal["iso_line", "cma_mae"] = "cma_mae"
     iso_sigma: float = 0.005
     line_sigma: float = 0.05
     #: CMA-MAE settings (``algorithm="cma_mae"``): the ES, its initial step size, how many emitters share the
@@ -76,6 +78,10 @@ class GeneratorConfig:
     num_emitters: int = 2
     learning_rate: float = 0.01
     threshold_min: float = 0.0
+    #: CMA-MAE only: keep as elites only candidates whose every episode lasts ``episode_length`` steps (the
+    #: emitters still learn from every candidate). Without it, new cells fill with policies that fall: on
+    #: walker2d at 1000 steps the share alive fell from 0.70 to 0.62 between 5k and 15k evaluations.
+    survivors_only: bool = False
     hidden_sizes: tuple[int, ...] = (128, 128)
     checkpoint_every: int = 25
     #: Storage dtype of the written archive. With ``float16`` every candidate is rounded to float16 *before* it
@@ -88,6 +94,9 @@ class GeneratorConfig:
             raise ValueError(f"--iterations must be at least 1, got {self.iterations}")
         if self.batch_size < 1 or self.episodes < 1 or self.episode_length < 1:
             raise ValueError("--batch-size, --episodes and --episode-length must be positive")
+        if self.survivors_only and self.algorithm != "cma_mae":
+            raise ValueError("--survivors-only needs --algorithm cma_mae (Iso+LineDD mutates elites, and a young "
+                             "archive has no survivors to mutate)")
         if self.algorithm == "cma_mae" and (self.num_emitters < 1 or self.batch_size % self.num_emitters):
             raise ValueError(
                 f"--batch-size {self.batch_size} must be a positive multiple of --num-emitters {self.num_emitters}"
@@ -100,6 +109,8 @@ class GeneratorConfig:
         if self.algorithm == "iso_line":  # the CMA-MAE settings do not apply; keep older checkpoints resumable
             for k in ("algorithm", "es", "sigma0", "num_emitters", "learning_rate", "threshold_min"):
                 d.pop(k)
+        if not self.survivors_only:
+            d.pop("survivors_only")
         return d
 
 
@@ -258,7 +269,9 @@ class ArchiveGenerator:
             )
             for i in range(cfg.num_emitters)
         ]
-        self.scheduler = Scheduler(self.search_archive, emitters, result_archive=self.archive)
+        # survivors_only: step() fills the elites itself, with the candidates alive at the end of every episode.
+        result = None if cfg.survivors_only else self.archive
+        self.scheduler = Scheduler(self.search_archive, emitters, result_archive=result)
 
     def _best_elite(self) -> np.ndarray:
         d = self.archive.data(["solution", "objective"])
@@ -307,15 +320,20 @@ class ArchiveGenerator:
         measures = np.nan_to_num(res.measures, nan=0.0)
         # A policy that blew up must not become an elite: score it below anything the archive holds.
         objective[res.nonfinite] = -1e30
-        self.scheduler.tell(
-            objective,
-            measures,
+        fields = dict(
             obs_mean=np.array(mean),
             obs_var=np.array(var),
             traj_length=np.rint(res.episode_lengths.mean(1)).astype(np.int32),
             min_length=res.episode_lengths.min(1).astype(np.int32),
             eval_seed=np.full(b, seed, dtype=np.int64),
         )
+        self.scheduler.tell(objective, measures, **fields)
+        if self.config.survivors_only:
+            # The emitters learned from every candidate (search archive); the elites are the survivors alone.
+            keep = (fields["min_length"] >= self.config.episode_length) & ~res.nonfinite
+            if keep.any():
+                self.archive.add(solutions[keep], objective[keep], measures[keep],
+                                 **{k: v[keep] for k, v in fields.items()})
         self.obs_stats.update(res.obs_count, res.obs_sum, res.obs_sumsq)
         self.iteration += 1
         self.evaluations += b
