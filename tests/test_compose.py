@@ -226,3 +226,49 @@ def test_unknown_env_and_contactless_backend(tiny_models, tmp_path, capsys) -> N
 @pytest.mark.parametrize("option,value", [("--segments", "0"), ("--success-fraction", "1.5")])
 def test_impossible_settings(option, value, tmp_path, capsys) -> None:
     assert option in _error(capsys, "--checkpoint", "any.ckpt", option, value, "--out", str(tmp_path))
+
+
+def test_paper_protocol_shares_one_uniform_sequence_and_judges_the_trial_by_its_mean_length() -> None:
+    from lightning_pdiff.evaluation.compose import ConditionPool
+
+    pool = ConditionPool("measures", measures=np.zeros((3, 2)), protocol="paper",
+                         ranges=np.array([[0.0, 1.0], [0.5, 0.75]]))
+    draws = np.stack([pool.draw(np.random.default_rng(s), (50, 4)) for s in range(200)])
+    assert draws.shape == (200, 50, 4, 2)
+    assert (draws == draws[:, :1]).all()  # every env of a trial gets the same sequence
+    assert (draws[..., 1] >= 0.5).all() and (draws[..., 1] <= 0.75).all()
+    # Uniform in the box, not the elites' (all-zero) measures.
+    assert abs(draws[:, 0, :, 0].mean() - 0.5) < 0.05 and draws[:, 0, :, 0].std() > 0.25
+    text = ConditionPool("text", labels=["a", "b", "c"], protocol="paper")
+    t = text.draw(np.random.default_rng(0), (5, 4))
+    assert (t == t[:1]).all() and set(t.ravel()) <= {"a", "b", "c"}
+
+    # Trial 0: mean length 825 > 800 although one env failed; trial 1: mean 775, though 3 of 4 envs succeeded.
+    lengths = np.array([[1000, 1000, 1000, 300], [1000, 1000, 1000, 100]])
+    per_segment = np.minimum(np.maximum(lengths[..., None] - 250 * np.arange(4), 0), 250)
+    result = CompositionResult(
+        conditioning="measures", requested=np.full((2, 4, 4, 2), 0.5),
+        segment_measures=np.full((2, 4, 4, 2), 0.5), segment_lengths=per_segment,
+        segment_returns=np.ones((2, 4, 4)), nonfinite=np.zeros((2, 4), bool), segment_length=250,
+        success_fraction=0.8, protocol="paper",
+    )
+    np.testing.assert_array_equal(result.mean_length_per_trial, [825.0, 775.0])
+    assert result.success_rate_per_trial.tolist() == [1.0, 0.0]
+    archive_view = dataclasses.replace(result, protocol="archive")
+    assert archive_view.success_rate_per_trial.tolist() == [0.75, 0.75]
+
+
+def test_archive_baseline_answers_with_the_nearest_or_a_labelled_elite(tiny_models) -> None:
+    from lightning_pdiff.evaluation.compose import ArchiveBaseline
+
+    archive = load_archive(tiny_models["archive"])
+    baseline = ArchiveBaseline(archive)
+    target = np.asarray(archive.measures[[3, 0, 5]]) + 1e-4
+    out = baseline.generate(measures=target)
+    np.testing.assert_array_equal(out.params.numpy(), np.asarray(archive.params)[[3, 0, 5]])
+    np.testing.assert_array_equal(out.obs_var.numpy(), np.asarray(archive.obs_var)[[3, 0, 5]])
+    label = archive.labels[2]
+    rows = baseline.rows_for(texts=[label] * 8, seed=1)
+    assert all(archive.labels[r] == label for r in rows)
+    with pytest.raises(ValueError, match="no archive elite has the label"):
+        baseline.generate(texts=["not a label of this archive"])

@@ -6,12 +6,25 @@ the Brax state, so each policy has to take over the gait its predecessor left be
 the robot stays alive (no ``done``) for at least ``success_fraction`` of its steps (80%). A trial runs
 ``num_envs`` such episodes in parallel (50) and the success rate is averaged over trials (10).
 
-Conditions are drawn from the archive the model was trained on, so every requested behaviour is achievable:
+Two protocols (``protocol``):
 
-* measure models: the measures of archive elites drawn uniformly at random (with replacement), one per
-  ``(env, segment)``. Points of the measure box no elite reached are never asked for.
-* text models: the archive's *distinct* labels (optionally only those containing, or not containing, a
-  substring), drawn uniformly, so a label shared by many elites is not asked for more often than a rare one.
+* ``"archive"`` (the default): conditions are drawn from the archive the model was trained on, so every requested
+  behaviour is achievable, a new sequence per env, and success is counted per env (alive for at least
+  ``success_fraction`` of the steps).
+
+  - measure models: the measures of archive elites drawn uniformly at random (with replacement), one per
+    ``(env, segment)``. Points of the measure box no elite reached are never asked for.
+  - text models: the archive's *distinct* labels (optionally only those containing, or not containing, a
+    substring), drawn uniformly, so a label shared by many elites is not asked for more often than a rare one.
+
+* ``"paper"`` (the research code's notebook): per trial *one* sequence of conditions shared by every env:
+  measures drawn uniformly from the measure box (``rand(segments, k)`` scaled to the grid's ranges), or labels
+  drawn from the label set; a trial succeeds when the *mean* episode length over its envs exceeds
+  ``success_fraction`` of the episode (800 of 1000 steps). The success rate is the share of successful trials.
+
+:class:`ArchiveBaseline` answers each condition with an archive elite (the nearest in measure space, or one
+with that label): the same protocol run on it separates the cost of switching policies mid-episode from the
+model's own error.
 
 :class:`CompositionEvaluator` is the compiled rollout: ``jit(vmap(envs)(scan(segments)(scan(steps))))``, compiled
 once per ``(env, backend, num_envs, segments, segment_length, policy spec)`` and reused across trials. Per
@@ -50,6 +63,7 @@ from lightning_pdiff.models.protocols import PolicyGenerator
 log = logging.getLogger(__name__)
 
 Conditioning = Literal["measures", "text"]
+Protocol = Literal["archive", "paper"]
 
 
 # ------------------------------------------------------------------------------------------ compiled rollout
@@ -291,22 +305,95 @@ class ConditionPool:
     conditioning: Conditioning
     measures: np.ndarray | None = None
     labels: list[str] | None = None
+    #: ``"paper"``: one sequence per trial shared by every env, measures uniform in the box ``ranges``.
+    protocol: Protocol = "archive"
+    #: ``(k, 2)`` lower and upper bounds of each measure (the grid's ranges); the paper protocol draws in them.
+    ranges: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.protocol not in ("archive", "paper"):
+            raise ValueError(f"unknown composition protocol {self.protocol!r} (expected 'archive' or 'paper')")
         if self.conditioning == "measures" and (self.measures is None or len(self.measures) == 0):
             raise ValueError("measure conditioning needs at least one elite measure to draw from")
         if self.conditioning == "text" and not self.labels:
             raise ValueError("text conditioning needs at least one label to draw from")
+        if self.protocol == "paper" and self.conditioning == "measures":
+            if self.ranges is None:
+                raise ValueError("the paper protocol draws measures from the measure box: pass the grid's ranges")
+            self.ranges = np.asarray(self.ranges, dtype=np.float64).reshape(-1, 2)
 
     def __len__(self) -> int:
         return len(self.measures) if self.conditioning == "measures" else len(self.labels or [])
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
-        """Uniform random picks with replacement: ``shape + (k,)`` measures, or ``shape`` label strings."""
+        """``shape = (envs, segments)`` conditions: ``shape + (k,)`` measures or ``shape`` label strings.
+
+        Archive protocol: uniform picks of elites' measures (or distinct labels), with replacement, per env and
+        segment. Paper protocol: one sequence of ``segments`` conditions (uniform in the measure box, or labels
+        with replacement), the same for every env.
+        """
+        if self.protocol == "paper":
+            envs, segments = shape
+            if self.conditioning == "measures":
+                lo, hi = self.ranges[:, 0], self.ranges[:, 1]
+                seq = (lo + (hi - lo) * rng.random((segments, len(lo)))).astype(np.float32)
+            else:
+                seq = np.asarray(self.labels, dtype=object)[rng.integers(0, len(self), size=segments)]
+            return np.broadcast_to(seq, (envs, *seq.shape)).copy()
         idx = rng.integers(0, len(self), size=shape)
         if self.conditioning == "measures":
             return np.asarray(self.measures, dtype=np.float32)[idx]
         return np.asarray(self.labels, dtype=object)[idx]
+
+
+class ArchiveBaseline:
+    """A :class:`~lightning_pdiff.models.protocols.PolicyGenerator` that answers with the archive's own elites.
+
+    For requested measures it returns the elite nearest in measure space (L2); for a label, an elite carrying
+    that label (drawn with the ``seed``, so a repeated label need not give the same elite). Composition on it
+    measures what switching between the archive's policies costs, with no model error at all.
+
+    Args:
+        archive: The archive (its parameters, normalisers, measures and, for text, labels).
+    """
+
+    def __init__(self, archive: Any) -> None:
+        self.archive = archive
+        self._measures = np.asarray(archive.measures, dtype=np.float64)
+        self._by_label: dict[str, np.ndarray] = {}
+        if archive.labels is not None:
+            labels = np.asarray(archive.labels, dtype=object)
+            for text in set(labels.tolist()):
+                self._by_label[text] = np.flatnonzero(labels == text)
+
+    def rows_for(self, measures: np.ndarray | None = None, texts: Sequence[str] | None = None,
+                 seed: int | None = 0) -> np.ndarray:
+        """Archive rows answering each condition."""
+        if measures is not None:
+            m = np.asarray(measures, dtype=np.float64).reshape(len(measures), -1)
+            dist = ((m[:, None, :] - self._measures[None, :, :]) ** 2).sum(-1)
+            return dist.argmin(axis=1)
+        if texts is None:
+            raise ValueError("ArchiveBaseline.generate needs measures or texts")
+        rng = np.random.default_rng(seed)
+        rows = []
+        for text in texts:
+            if text not in self._by_label:
+                raise ValueError(f"no archive elite has the label {text!r}")
+            rows.append(rng.choice(self._by_label[text]))
+        return np.asarray(rows, dtype=np.int64)
+
+    def generate(self, measures: Any = None, texts: Sequence[str] | None = None, guidance_scale: float | None = None,
+                 num_steps: int | None = None, seed: int | None = 0) -> Any:
+        import torch
+
+        from lightning_pdiff.models.protocols import GeneratedPolicies
+
+        if measures is not None and hasattr(measures, "detach"):
+            measures = measures.detach().cpu().numpy()
+        rows = self.rows_for(measures, texts, seed)
+        take = lambda a: torch.from_numpy(np.ascontiguousarray(np.asarray(a)[rows], dtype=np.float32))  # noqa: E731
+        return GeneratedPolicies(take(self.archive.params), take(self.archive.obs_mean), take(self.archive.obs_var))
 
 
 # ------------------------------------------------------------------------------------------------- trials
@@ -328,6 +415,7 @@ class CompositionResult(ComposedEpisodes):
     conditioning: Conditioning
     requested: np.ndarray
     success_fraction: float
+    protocol: Protocol = "archive"
 
     @property
     def num_trials(self) -> int:
@@ -351,8 +439,21 @@ class CompositionResult(ComposedEpisodes):
         return (self.episode_lengths >= self.success_steps) & ~self.nonfinite
 
     @property
+    def mean_length_per_trial(self) -> np.ndarray:
+        """``(T,)`` mean episode length over each trial's envs (non-finite episodes count as they ended)."""
+        return self.episode_lengths.mean(axis=1)
+
+    @property
+    def trial_success(self) -> np.ndarray:
+        """``(T,)`` paper protocol: the trial's mean episode length exceeds ``success_fraction`` of the episode."""
+        return self.mean_length_per_trial > self.success_fraction * self.episode_length
+
+    @property
     def success_rate_per_trial(self) -> np.ndarray:
-        """``(T,)`` share of successful episodes in each trial."""
+        """``(T,)`` archive protocol: the share of successful episodes in each trial; paper protocol: 1 or 0,
+        whether the trial succeeded."""
+        if self.protocol == "paper":
+            return self.trial_success.astype(np.float64)
         return self.success.mean(axis=1)
 
     def mem_per_segment(self) -> list[float] | None:
@@ -451,6 +552,7 @@ def run_composition(model: PolicyGenerator, evaluator: CompositionEvaluator, poo
         conditioning=pool.conditioning,
         requested=np.stack(requested),
         success_fraction=float(success_fraction),
+        protocol=pool.protocol,
     )
 
 
