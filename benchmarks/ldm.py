@@ -11,11 +11,21 @@ checkpoint, then times, at paper sizes (UNet base 64, (1, 2, 4), 600 cosine step
   through the sampling path (:class:`~lightning_pdiff.models.ldm.unet.SamplingUNet`), and once through the
   module's forward at every step (the reference path, ``fast=False``) for comparison.
 
-The research code on a 2-core machine of this kind: 0.33 s per step (it re-encoded every batch through the VAE;
-its UNet alone 0.10 s) and 2.1 s for 50 latents x 100 DDIM steps. The last line printed is
-``train_step_s=<median measure-conditioned step> ddim_50x100_s=<unguided sampling time>``.
+The measure-conditioned timings run twice, same VAE, data and settings: for our default UNet (``[default]``) and
+for the paper replica, the research code's UNet (``[replica]``, ``unet_options=RESEARCH_UNET`` as in
+``conf/paper/``; ``--skip-replica`` leaves it out), then their ratios.
 
-    python benchmarks/ldm.py --steps 30 --repeats 3 [--threads 0]
+The research code on a 2-core machine of this kind: 0.33 s per step (it re-encoded every batch through the VAE;
+its UNet alone 0.10 s) and 2.1 s for 50 latents x 100 DDIM steps.
+
+Then the sampler table: 50 latents with DDIM and with DPM-Solver++(2M) at 100, 50, 20, 10 and 5 steps on one
+thread, and with ``--checkpoint LDM.ckpt`` (a trained measure model) the latent recall of each over its training
+archive (:mod:`lightning_pdiff.evaluation.latents`). The second-to-last line is
+``train_step_s=<median measure-conditioned step> ddim_50x100_s=<unguided sampling time>`` of the default UNet,
+with the replica's ``replica_train_step_s=... replica_ddim_50x100_s=...``; the last,
+``default_sampler_50_s=<time>``: 50 latents with the model's default sampler and steps.
+
+    python benchmarks/ldm.py --steps 30 --repeats 3 [--threads 0] [--checkpoint runs/.../last.ckpt]
 """
 
 from __future__ import annotations
@@ -29,12 +39,14 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 
 from lightning_pdiff.archive import PolicySpec, save_archive
 from lightning_pdiff.data import LatentDataModule, PolicyDataModule
 from lightning_pdiff.models.compression import count_parameters
 from lightning_pdiff.models.ldm import LatentDiffusionModule
+from lightning_pdiff.models.ldm.unet import RESEARCH_UNET
 from lightning_pdiff.models.vae import VAEModule
 from lightning_pdiff.testing.fixtures import make_archive
 
@@ -71,11 +83,6 @@ def _trainer(max_steps: int, callbacks: list[L.Callback] | None = None) -> L.Tra
     )
 
 
-def _timed(fn: Callable[[], Any], repeats: int) -> float:
-    """Median wall time of ``fn`` after one warm-up call."""
-    return _timed_wall_cpu(fn, repeats)[0]
-
-
 def _timed_wall_cpu(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     """Median wall time and median process CPU time of ``fn`` after one warm-up call. On a shared machine the
     CPU time is what the run would take on an idle core (with one thread)."""
@@ -95,7 +102,7 @@ def _fit_steps(model: LatentDiffusionModule, dm: LatentDataModule, steps: int, w
     return statistics.median(timer.times[warmup:])
 
 
-def _bare_unet_step(model: LatentDiffusionModule, repeats: int) -> float:
+def _bare_unet_step(model: LatentDiffusionModule, repeats: int) -> tuple[float, float]:
     """Loss + backward + fused AdamW on random latents at batch 32: the UNet alone, no Lightning loop."""
     opt = torch.optim.AdamW(model.diffusion.parameters(), lr=1e-3, fused=True)
     z, m = torch.randn(32, *model.latent_shape), torch.rand(32, 2)
@@ -107,7 +114,38 @@ def _bare_unet_step(model: LatentDiffusionModule, repeats: int) -> float:
         loss.backward()
         opt.step()
 
-    return _timed(step, repeats)
+    return _timed_wall_cpu(step, repeats)
+
+
+def _time_unet(
+    name: str, model: LatentDiffusionModule, dm: LatentDataModule, measures: torch.Tensor, ns: argparse.Namespace
+) -> dict[str, float]:
+    """Train-step, bare-step and sampling times of one measure-conditioned model, printed with ``name``."""
+    unet_n, cond_n = count_parameters(model.unet), count_parameters(model.conditioner)
+    print(f"[{name}] params: unet={unet_n:,} measure_conditioner={cond_n:,}")
+    c0 = time.process_time()
+    step = _fit_steps(model, dm, ns.steps, ns.warmup)
+    fit_cpu = time.process_time() - c0
+    print(f"[{name}] train step, measures, batch 32 (Trainer.fit, cached latents): median {step:.4f} s "
+          f"(the whole fit, including setup and encoding the archive once: {fit_cpu:.1f} s process CPU)")
+    bare, bare_cpu = _bare_unet_step(model, ns.steps)
+    print(f"[{name}] bare UNet step (loss + backward + fused AdamW), batch 32: median {bare:.4f} s "
+          f"(process CPU {bare_cpu:.4f} s)")
+    model.eval()
+    sample_s, sample_cpu = _timed_wall_cpu(
+        lambda: model.sample_latents(measures, num_steps=100, guidance_scale=1.0), ns.repeats
+    )
+    guided_s, guided_cpu = _timed_wall_cpu(
+        lambda: model.sample_latents(measures, num_steps=100, guidance_scale=2.0), ns.repeats
+    )
+    plain_s, plain_cpu = _timed_wall_cpu(
+        lambda: model.diffusion.sample(measures, model.latent_shape, 1.0, 100, 0.0, fast=False), ns.repeats
+    )
+    print(f"[{name}] sample 50 latents x 100 DDIM steps: wall {sample_s:.3f} s (process CPU {sample_cpu:.3f} s)")
+    print(f"[{name}]   module forward at every step (fast=False): wall {plain_s:.3f} s (process CPU {plain_cpu:.3f} s)")
+    print(f"[{name}]   with guidance (2 passes per step, batched): wall {guided_s:.3f} s "
+          f"(process CPU {guided_cpu:.3f} s)")
+    return dict(params=unet_n + cond_n, step=step, bare=bare, sample=sample_s, plain=plain_s)
 
 
 def main(args: Sequence[str] | None = None) -> tuple[float, float]:
@@ -125,6 +163,10 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     )
     parser.add_argument("--text-encoder", default=None, help="a local encoder folder instead of the random T5")
     parser.add_argument("--skip-text", action="store_true")
+    parser.add_argument("--skip-replica", action="store_true", help="time only our default UNet")
+    parser.add_argument("--checkpoint", help="a trained measure LDM: the sampler table also reports its latent recall "
+                                             "over its training archive (without: times only)")
+    parser.add_argument("--archive", help="the archive for --checkpoint's recall (default: the one it records)")
     ns = parser.parse_args(args)
     if ns.threads > 0:
         torch.set_num_threads(ns.threads)
@@ -141,36 +183,26 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
         trainer.save_checkpoint(d / "vae.ckpt")
 
         dm = LatentDataModule(str(archive_path), batch_size=32)
-        model = LatentDiffusionModule(str(d / "vae.ckpt"), measure_dim=2)
-        unet_n, cond_n = count_parameters(model.unet), count_parameters(model.conditioner)
-        vae_n = count_parameters(model.vae)
-        print(f"threads={torch.get_num_threads()} policy_params={spec.num_params} elites={ns.elites}")
-        print(f"params: unet={unet_n:,} measure_conditioner={cond_n:,} vae_frozen={vae_n:,} (not trained here)")
-
-        c0 = time.process_time()
-        step_measures = _fit_steps(model, dm, ns.steps, ns.warmup)
-        fit_cpu = time.process_time() - c0
-        print(f"train step, measures, batch 32 (Trainer.fit, cached latents): median {step_measures:.4f} s "
-              f"(the whole fit, including setup and encoding the archive once: {fit_cpu:.1f} s process CPU)")
-        bare = _bare_unet_step(model, ns.steps)
-        print(f"bare UNet step (loss + backward + fused AdamW), batch 32: median {bare:.4f} s")
-
         measures = torch.rand(50, 2, generator=torch.Generator().manual_seed(0))
-        model.eval()
-        sample_s, sample_cpu = _timed_wall_cpu(
-            lambda: model.sample_latents(measures, num_steps=100, guidance_scale=1.0), ns.repeats
-        )
-        guided_s, guided_cpu = _timed_wall_cpu(
-            lambda: model.sample_latents(measures, num_steps=100, guidance_scale=2.0), ns.repeats
-        )
+        print(f"threads={torch.get_num_threads()} policy_params={spec.num_params} elites={ns.elites}")
+        model = LatentDiffusionModule(str(d / "vae.ckpt"), measure_dim=2)
+        print(f"params: vae_frozen={count_parameters(model.vae):,} (not trained here)")
+        default = _time_unet("default", model, dm, measures, ns)
         decode_s, decode_cpu = _timed_wall_cpu(lambda: model.vae.decode(torch.randn(50, *model.latent_shape)), 3)
-        plain_s, plain_cpu = _timed_wall_cpu(
-            lambda: model.diffusion.sample(measures, model.latent_shape, 1.0, 100, 0.0, fast=False), ns.repeats
-        )
-        print(f"sample 50 latents x 100 DDIM steps: wall {sample_s:.3f} s (process CPU {sample_cpu:.3f} s)")
-        print(f"  module forward at every step (fast=False): wall {plain_s:.3f} s (process CPU {plain_cpu:.3f} s)")
-        print(f"  with guidance (2 passes per step, batched): wall {guided_s:.3f} s (process CPU {guided_cpu:.3f} s)")
         print(f"VAE decoding of 50 latents: wall {decode_s:.3f} s (process CPU {decode_cpu:.3f} s)")
+        step_measures, sample_s = default["step"], default["sample"]
+        default_s = sampler_table(ns, model)
+        if not ns.skip_replica:
+            torch.manual_seed(0)
+            replica_model = LatentDiffusionModule(str(d / "vae.ckpt"), measure_dim=2, unet_options=RESEARCH_UNET)
+            replica = _time_unet("replica", replica_model, dm, measures, ns)
+            del replica_model
+            print(
+                "replica / default: params x{:.2f}, train step x{:.2f}, bare step x{:.2f}, sampling x{:.2f}, "
+                "plain-forward sampling x{:.2f}".format(
+                    *(replica[k] / default[k] for k in ("params", "step", "bare", "sample", "plain"))
+                )
+            )
 
         if not ns.skip_text:
             text_dm = LatentDataModule(str(archive_path), batch_size=32, use_labels=True)
@@ -190,8 +222,59 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
             step_text = _fit_steps(text_model, text_dm, ns.steps, ns.warmup)
             print(f"train step, text, batch 32 (encoder fine-tuned): median {step_text:.4f} s")
 
-    print(f"train_step_s={step_measures:.4f} ddim_50x100_s={sample_s:.3f}")
+    last = f"train_step_s={step_measures:.4f} ddim_50x100_s={sample_s:.3f}"
+    if not ns.skip_replica:
+        last += f" replica_train_step_s={replica['step']:.4f} replica_ddim_50x100_s={replica['sample']:.3f}"
+    print(last)
+    print(f"default_sampler_50_s={default_s:.4f}")
     return step_measures, sample_s
+
+
+#: The sampler table's rows: (sampler, steps).
+SAMPLER_ROWS = [(kind, n) for kind in ("ddim", "dpm_solver") for n in (100, 50, 20, 10, 5)]
+
+
+def sampler_table(ns: argparse.Namespace, untrained: LatentDiffusionModule) -> float:
+    """Time for 50 latents (one thread, median of ``--repeats``) and, with ``--checkpoint``, latent recall over
+    the model's training archive, for DDIM and DPM-Solver++(2M) at 100, 50, 20, 10 and 5 steps. Without a
+    checkpoint the times are those of ``untrained`` (speed does not depend on the weights). Returns the time of
+    the model's default sampler and steps (``sampler``, ``num_sampling_steps``)."""
+    from lightning_pdiff.evaluation.latents import latent_recall
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model, archive = untrained, None
+        if ns.checkpoint:
+            from lightning_pdiff.archive import load_archive
+            from lightning_pdiff.models.loading import load_model
+
+            loaded = load_model(ns.checkpoint)
+            model = loaded.model
+            archive = load_archive(ns.archive or loaded.training_archive())
+            measures = torch.from_numpy(np.asarray(archive.measures[:50], dtype=np.float32))
+            print(f"sampler table, {ns.checkpoint}: 50 latents on 1 thread; recall over all {len(archive)} elites")
+        else:
+            measures = torch.rand(50, 2, generator=torch.Generator().manual_seed(0))
+            print("sampler table, untrained default UNet: 50 latents on 1 thread (--checkpoint adds recall)")
+        print(f"{'sampler':11s} {'steps':>5s} {'50 latents s':>12s} {'recall':>7s} {'median rel err':>14s}")
+        times = {}
+        for kind, n in SAMPLER_ROWS:
+            times[(kind, n)] = _timed_wall_cpu(
+                lambda: model.sample_latents(measures=measures, num_steps=n, sampler=kind, seed=0), ns.repeats)[0]
+            row = f"{kind:11s} {n:5d} {times[(kind, n)]:12.4f}"
+            if archive is not None:
+                rec = latent_recall(model, archive, num_steps=n, sampler=kind)
+                row += f" {rec['recall']:7.3f} {rec['median_relative_error']:14.3f}"
+            print(row)
+        default = (str(model.hparams.get("sampler", "ddim")), int(model.hparams.num_sampling_steps))
+        if default not in times:
+            times[default] = _timed_wall_cpu(lambda: model.sample_latents(
+                measures=measures, num_steps=default[1], sampler=default[0], seed=0), ns.repeats)[0]
+        print(f"the model's default sampler: {default[0]}, {default[1]} steps")
+        return times[default]
+    finally:
+        torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

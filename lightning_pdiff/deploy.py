@@ -20,7 +20,6 @@ import dataclasses
 import functools
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as safetensors_bytes
 
+from lightning_pdiff.archive import files
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec, normalize_obs
 
 FORMAT_NAME = "lightning_pdiff.policy"
@@ -133,16 +133,12 @@ def _problems(tensors: Mapping[str, torch.Tensor]) -> list[str]:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file next to ``path``, then rename it: a crash never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` to a temporary file next to ``path``, then rename it: a crash never leaves half a file.
+
+    Raises:
+        WriteError: the file cannot be written; ``path`` is left as it was.
+    """
+    files.write_atomic(path, data)
 
 
 def save_policy(
@@ -171,6 +167,7 @@ def save_policy(
     Raises:
         FileExistsError: ``path`` exists and ``overwrite`` is false.
         ValueError: wrong sizes, non-finite values or a negative variance (nothing is written).
+        WriteError: the file cannot be written (full disk, read-only folder, ...); ``path`` is left as it was.
     """
     path = Path(path)
     if path.exists() and not overwrite:
@@ -178,7 +175,9 @@ def save_policy(
     tensors = _policy_tensors(spec, params, obs_mean, obs_var)
     problems = _problems(tensors)
     if problems:
-        raise ValueError(f"{path}: refusing to write an unusable policy: " + "; ".join(problems))
+        shown = "; ".join(problems[:2]) + (f"; and {len(problems) - 2} more" if len(problems) > 2 else "")
+        raise ValueError(f"{path}: refusing to write an unusable policy ({shown}) (the model produced non-finite "
+                         "parameters for this condition: try another seed or guidance scale)")
     header = {
         "format": FORMAT_NAME,
         "format_version": str(FORMAT_VERSION),

@@ -272,3 +272,24 @@ def test_archive_baseline_answers_with_the_nearest_or_a_labelled_elite(tiny_mode
     assert all(archive.labels[r] == label for r in rows)
     with pytest.raises(ValueError, match="no archive elite has the label"):
         baseline.generate(texts=["not a label of this archive"])
+
+
+def test_paper_protocol_with_the_archive_baseline(tiny_models, tmp_path) -> None:
+    out = tmp_path / "paper"
+    assert _compose("--checkpoint", str(tiny_models["ldm"]), "--out", str(out), "--protocol", "paper",
+                    "--with-baseline", *TINY_RUN) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["protocol"] == "paper" and "uniform in the measure box" in report["conditions"]
+    # A paper-protocol trial either succeeds or not; the rate is the share of trials.
+    assert all(r in (0.0, 1.0) for r in report["success_rate_per_trial"])
+    assert [r == 1.0 for r in report["success_rate_per_trial"]] == [
+        m > 0.8 * 50 for m in report["mean_length_per_trial"]]
+    base = report["archive_baseline"]
+    assert len(base["mean_length_per_trial"]) == 2 and base["answers"] == "nearest elite in measure space"
+    assert 1 <= base["mean_episode_length"] <= 50
+
+
+def test_compose_help_names_the_paper_protocol_and_the_baseline(capsys) -> None:
+    assert main(["evaluate", "compose", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "--protocol" in text and "{archive,paper}" in text and "--with-baseline" in text

@@ -37,7 +37,7 @@ def test_the_shipped_tree_is_complete():
         "quickstart/vae.yaml", "quickstart/ldm.yaml",
         # the CPU-hour runs of the README's fidelity table
         "walker2d/vae_cpu.yaml", "walker2d/ldm_cpu.yaml", "walker2d/ldm_cpu_fourier.yaml",
-    }
+    } | {f"paper/{e}/{k}.yaml" for e in envs for k in ("vae", "ldm")}  # the research code's networks
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
 
 

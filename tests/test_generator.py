@@ -81,7 +81,7 @@ def test_killed_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
 def test_resume_refuses_a_checkpoint_with_other_settings(tmp_path, finished):
     gen, _, out = finished
     other = dataclasses.replace(CFG, seed=1)
-    with pytest.raises(ArchiveError, match="different settings"):
+    with pytest.raises(ArchiveError, match=r"different settings \(seed: 0 in the checkpoint, 1 now\)"):
         ArchiveGenerator(other, out.with_name("a.safetensors"), resume=True, overwrite=True, progress=False)
 
 

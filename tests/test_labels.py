@@ -1,35 +1,72 @@
-"""Behaviour labels: deterministic templates over contact, speed and falling."""
+"""Behaviour labels: a vocabulary over contact, speed, posture and falling, with paraphrases that map back."""
 
 import numpy as np
+import pytest
 
-from lightning_pdiff.qd.labels import LabelThresholds, describe, label_behaviours
+from lightning_pdiff.qd.labels import (
+    Behaviour,
+    LabelThresholds,
+    behaviour_of,
+    classify,
+    label_behaviours,
+    phrase,
+    propagate_labels,
+    vocabulary,
+)
 
-T = LabelThresholds(slow_speed=0.5, quick_speed=1.5)
+T = LabelThresholds(speed_edges=(0.5, 1.0, 1.5, 2.0), height_edges=(1.1, 1.2), pitch_edges=(-0.2, 0.1))
 
 
-def test_templates_read_as_the_behaviour():
-    assert describe("walker2d", [0.05, 0.9], 2.0, False, T) == "quickly hop forward on the left foot"
-    assert describe("walker2d", [0.9, 0.05], 1.0, False, T) == "hop forward on the right foot"
-    assert describe("walker2d", [0.4, 0.5], 0.3, False, T) == "slowly walk forward"
-    assert describe("walker2d", [0.4, 0.5], 2.0, False, T) == "quickly run forward"
-    assert describe("walker2d", [0.8, 0.9], 0.0, False, T) == "shuffle in place with both feet down"
-    assert describe("halfcheetah", [0.1, 0.1], -1.0, False, T) == "bound backward"
-    assert describe("walker2d", [0.4, 0.5], 2.0, True, T) == "fall over"
+def _text(measures, speed, frac=1.0, height=1.15, pitch=0.0, variant=0):
+    return phrase("walker2d", classify("walker2d", measures, speed, frac, height, pitch, T), variant)
 
 
-def test_archive_labels_use_speed_terciles_and_fall_threshold():
+def test_labels_read_as_the_behaviour():
+    assert _text([0.05, 0.9], 1.7) == "quickly hop forward on the left foot"
+    assert _text([0.9, 0.05], 1.2) == "hop forward on the right foot"
+    assert _text([0.4, 0.5], 0.3) == "very slowly walk forward"
+    assert _text([0.4, 0.5], 2.5, height=1.3, pitch=0.3) == "very quickly run forward, upright, leaning back"
+    assert _text([0.8, 0.9], 0.0, height=1.0) == "shuffle in place with both feet down, crouched"
+    assert _text([0.9, 0.4], 1.2, pitch=-0.5) == "limp forward, leaning on the right foot, leaning forward"
+    assert _text([0.1, 0.1], -1.0) == "leap backward"
+    assert _text([0.4, 0.5], 2.0, frac=0.1) == "fall over"
+    assert _text([0.05, 0.9], 0.7, frac=0.5) == "slowly hop forward on the left foot, then stumble and fall"
+    assert _text([0.05, 0.9], 1.7, variant=1) == "hopping forward on the left foot quickly"
+    assert _text([0.05, 0.9], 1.7, variant=2) == "move forward quickly by hopping on the left foot"
+
+
+def test_every_paraphrase_maps_back_to_its_class():
+    vocab = vocabulary("walker2d")
+    assert len(vocab) > 1000  # the documented vocabulary: every class in three phrasings
+    b = classify("walker2d", [0.05, 0.9], 1.7, 1.0, 1.0, 0.3, T)
+    texts = {phrase("walker2d", b, v) for v in range(3)}
+    assert len(texts) == 3 and {behaviour_of("walker2d", t) for t in texts} == {b}
+    assert behaviour_of("walker2d", "a hand-written label") is None
+    assert isinstance(behaviour_of("walker2d", "fall over"), Behaviour)
+
+
+def test_an_archive_gets_balanced_words_and_many_distinct_labels():
     rng = np.random.default_rng(0)
-    n = 60
-    measures = rng.uniform(0.3, 0.5, (n, 2))
-    speeds = np.linspace(0.2, 3.0, n)
-    lengths = np.full(n, 250.0)
-    lengths[:5] = 100.0  # fell
-    labels, t = label_behaviours("walker2d", measures, speeds, lengths, episode_length=250)
-    assert labels[:5] == ["fall over"] * 5
-    moving = labels[5:]
-    assert sum(s.startswith("slowly") for s in moving) == sum(s.startswith("quickly") for s in moving)
-    assert t.slow_speed < t.quick_speed
-    assert label_behaviours("walker2d", measures, speeds, lengths, 250)[0] == labels  # deterministic
+    n = 1000
+    measures = rng.uniform(0.0, 1.0, (n, 2))
+    speeds = rng.uniform(-0.5, 3.0, n)
+    lengths = np.where(rng.random(n) < 0.1, 100.0, 1000.0)
+    heights, pitches = rng.normal(1.15, 0.05, n), rng.normal(-0.1, 0.2, n)
+    labels, classes, t = label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches)
+    assert len(set(labels)) >= 60 and len(set(classes)) >= 30
+    standing_forward = [c for c, ln, s in zip(classes, lengths, speeds) if ln == 1000 and s > 0.1]
+    counts = [sum(c.speed == w for c in standing_forward) for w in ("very slowly", "slowly", "", "quickly")]
+    assert max(counts) - min(counts) <= 0.05 * len(standing_forward)  # quintiles
+    assert all(behaviour_of("walker2d", s) == c for s, c in zip(labels, classes))
+    assert label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches)[0] == labels
+
+
+def test_hand_written_labels_propagate_to_the_nearest_elite():
+    measures = np.array([[0.0, 0.0], [0.1, 0.0], [0.9, 0.9], [1.0, 1.0], [0.45, 0.4]])
+    out = propagate_labels(measures, {0: "stand still", 3: "run on both feet"})
+    assert out == ["stand still", "stand still", "run on both feet", "run on both feet", "stand still"]
+    with pytest.raises(ValueError, match="indices"):
+        propagate_labels(measures, {7: "x"})
 
 
 def test_label_command_rolls_out_and_writes_research_json(tmp_path):
@@ -45,5 +82,27 @@ def test_label_command_rolls_out_and_writes_research_json(tmp_path):
     assert main(["archive", "label", str(path), "--out", str(out), "--episodes", "2"]) == 0
     labels = json.loads(out.read_text())
     assert sorted(labels, key=int) == [str(i) for i in range(6)]
-    assert all(isinstance(v, str) and v for v in labels.values())
+    assert all(behaviour_of("walker2d", v) is not None for v in labels.values())
     assert main(["archive", "label", str(path), "--out", str(out)]) == 2  # never overwrites unasked
+
+
+def test_label_command_propagates_hand_written_labels(tmp_path, capsys):
+    import json
+
+    from lightning_pdiff.archive import PolicySpec, load_archive, save_archive
+    from lightning_pdiff.cli.main import main
+    from lightning_pdiff.testing.fixtures import make_archive
+
+    path = save_archive(make_archive(8, PolicySpec(17, 6, (16, 16)), grid_dims=(5, 5)), tmp_path / "a.safetensors")
+    archive = load_archive(path)
+    hand = tmp_path / "hand.json"
+    hand.write_text(json.dumps({"0": "stand on one leg", "5": "sprint"}))
+    out = tmp_path / "labels.json"
+    assert main(["archive", "label", str(path), "--from-json", str(hand), "--out", str(out)]) == 0
+    labels = json.loads(out.read_text())
+    assert labels["0"] == "stand on one leg" and labels["5"] == "sprint"
+    expected = propagate_labels(np.asarray(archive.measures), {0: "stand on one leg", 5: "sprint"})
+    assert [labels[str(i)] for i in range(8)] == expected
+    hand.write_text(json.dumps({"99": "x"}))
+    assert main(["archive", "label", str(path), "--from-json", str(hand), "--out", str(tmp_path / "b.json")]) == 2
+    assert "outside the archive" in capsys.readouterr().err

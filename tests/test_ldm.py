@@ -359,3 +359,22 @@ def test_fourier_measure_encoder_and_cosine_schedule_train_and_reload(ldm_data, 
     assert torch.equal(
         loaded.generate(measures=measures, num_steps=5).params, model.generate(measures=measures, num_steps=5).params
     )
+
+
+def test_dpm_solver_sampler_is_an_option_and_a_default(tiny_models):
+    """``sampler="dpm_solver"`` samples deterministically, differs from DDIM, and becomes the default through
+    the ``sampler`` hyperparameter; DDIM's eta has no meaning for it."""
+    from lightning_pdiff.models.loading import load_model
+
+    model = load_model(tiny_models["ldm"]).model
+    measures = torch.tensor([[0.2, 0.8], [0.5, 0.5], [0.9, 0.1]])
+    dpm = model.sample_latents(measures=measures, num_steps=5, sampler="dpm_solver", seed=3)
+    again = model.sample_latents(measures=measures, num_steps=5, sampler="dpm_solver", seed=3)
+    ddim = model.sample_latents(measures=measures, num_steps=5, sampler="ddim", seed=3)
+    assert torch.isfinite(dpm).all() and torch.equal(dpm, again) and not torch.allclose(dpm, ddim)
+    model.hparams.sampler = "dpm_solver"
+    assert torch.equal(model.sample_latents(measures=measures, num_steps=5, seed=3), dpm)
+    with pytest.raises(ValueError, match="deterministic"):
+        model.sample_latents(measures=measures, num_steps=5, eta=0.5, seed=3)
+    with pytest.raises(ValueError, match="unknown sampler"):
+        model.sample_latents(measures=measures, num_steps=5, sampler="euler", seed=3)

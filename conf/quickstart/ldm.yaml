@@ -25,7 +25,10 @@ model:
     lr: 1.0e-03
     lr_schedule: cosine
     lr_final_fraction: 0.01
-    num_sampling_steps: 100
+    # DPM-Solver++(2M), 5 steps: latent recall within 0.01 of 100 DDIM steps on the quickstart model of the
+    # shipped archive, 50 latents in 0.065 s on one core against 1.31 s (benchmarks/ldm.py --checkpoint).
+    sampler: dpm_solver
+    num_sampling_steps: 5
     eta: 0.0
     guidance_scale: 1.0
 data:

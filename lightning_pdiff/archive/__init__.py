@@ -9,6 +9,7 @@ from lightning_pdiff.archive.archive import (
     GridSpec,
 )
 from lightning_pdiff.archive.cvt import cvt_centroids, cvt_subset
+from lightning_pdiff.archive.files import WriteError
 from lightning_pdiff.archive.formats import UntrustedPickleError, load_archive
 from lightning_pdiff.archive.native import load_archive_native, save_archive
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec, normalize_obs
@@ -23,6 +24,7 @@ __all__ = [
     "GridSpec",
     "PolicySpec",
     "UntrustedPickleError",
+    "WriteError",
     "cvt_centroids",
     "cvt_subset",
     "load_archive",

@@ -279,9 +279,28 @@ class Archive:
                 f"{where}: {int(outside.sum())} elite(s) have measures outside the grid bounds "
                 f"{self.grid.lower}..{self.grid.upper} (row {r}: {np.asarray(self.measures[r]).tolist()})"
             )
-        if (np.asarray(self.obs_var) < 0).any():
-            raise ArchiveError(f"{where}: observation variances must be non-negative")
+        var = np.asarray(self.obs_var)
+        if (var <= 0).any():
+            rows, dims = np.nonzero(var <= 0)
+            raise ArchiveError(
+                f"{where}: {len(rows)} obs_var value(s) are zero or negative (first at row {rows[0]}, obs dim "
+                f"{dims[0]}: {var[rows[0], dims[0]]:g}); an observation normaliser's variances must be positive "
+                "(fix the normaliser that made the archive)"
+            )
         return self
+
+    @property
+    def alive_at_end(self) -> float | None:
+        """Share of elites whose every evaluation episode lasted the whole episode length (``None`` when the
+        archive records neither the per-elite shortest episode, ``extras["min_length"]``, nor the mean one)."""
+        if self.env is None or not len(self):
+            return None
+        lengths = self.extras.get("min_length")
+        if lengths is None:
+            lengths = self.traj_lengths
+        if lengths is None:
+            return None
+        return float(np.mean(np.asarray(lengths) >= self.env.episode_length))
 
     def summary(self) -> dict[str, Any]:
         """The facts ``pdiff archive info`` prints."""
@@ -301,6 +320,8 @@ class Archive:
             "objective_max": float(obj.max()) if len(obj) else None,
             "qd_score_pyribs": self.qd_score("pyribs"),
             "env": self.env.to_dict() if self.env else None,
+            "episode_length": self.env.episode_length if self.env else None,
+            "alive_at_end": self.alive_at_end,
             "has_labels": self.labels is not None,
             "array_bytes": self.nbytes,
         }

@@ -35,6 +35,8 @@ PPGA_ENV_DIMS: dict[str, tuple[int, int]] = {
 }
 
 _PICKLE_MAGIC = b"\x80"
+#: Per-elite DataFrame columns that must be numbers (others, e.g. labels, are kept as they are).
+_NUMERIC_EXTRAS = frozenset({"obs_mean", "obs_var", "traj_length", "traj_lengths"})
 
 
 class UntrustedPickleError(ArchiveError):
@@ -72,7 +74,7 @@ def load_archive(
     """
     p = Path(path)
     if not p.exists():
-        raise ArchiveError(f"{p}: no such file")
+        raise ArchiveError(f"{p}: no such file" + ("" if p.is_absolute() else f" (relative to {Path.cwd()})"))
     if p.is_dir():
         raise ArchiveError(f"{p}: is a directory, expected an archive file")
     if p.stat().st_size == 0:
@@ -86,7 +88,7 @@ def load_archive(
     elif p.suffix == ".safetensors":
         archive = load_archive_native(p, mmap=mmap)  # raises the precise header problem
     elif p.suffix == ".csv":
-        archive = _from_dataframe(_read_csv(p), p, hints)
+        archive = _from_dataframe(_read_csv(p), p, hints, csv=True)
     elif magic == _PICKLE_MAGIC or p.suffix in (".pkl", ".pickle", ".pd"):
         archive = _from_pickle(p, trust_pickle, hints)
     else:
@@ -114,13 +116,25 @@ class _Hints:
             return None
         return EnvInfo(self.env, self.backend or default_backend, self.episode_length or 1000)
 
-    def grid(self, path: Path, measure_dim: int) -> GridSpec:
+    def grid(self, path: Path, measure_dim: int, measure_columns: Sequence[str] | None = None) -> GridSpec:
         dims = self.grid_dims
+        given = "grid_dims (CLI: --grid-dims)"
         if dims is None and self.env in DEFAULT_GRID_DIMS:
-            dims = DEFAULT_GRID_DIMS[self.env]
+            dims, given = DEFAULT_GRID_DIMS[self.env], f"the default grid of {self.env}"
         if dims is None:
             raise ArchiveError(f"{path}: the file does not record its grid; pass grid_dims (CLI: --grid-dims)")
         if len(dims) != measure_dim:
+            if measure_columns:
+                found = f"{measure_dim} measure column(s) ({', '.join(measure_columns)})"
+                prefix = measure_columns[0].rsplit("_", 1)[0]
+                if len(dims) > measure_dim:
+                    problem = f"column {prefix}_{measure_dim} is missing"
+                else:
+                    problem = f"{given} gives only {len(dims)} dims"
+                raise ArchiveError(
+                    f"{path}: {problem}: the file has {found} but {given} is the grid {tuple(dims)} of "
+                    f"{len(dims)} dims (pass --grid-dims with one value per measure column)"
+                )
             raise ArchiveError(f"{path}: grid {tuple(dims)} has {len(dims)} dims but the elites have {measure_dim} measures")
         return GridSpec.unit(dims)
 
@@ -129,9 +143,10 @@ class _Hints:
 def _from_pickle(path: Path, trust_pickle: bool, hints: _Hints) -> Archive:
     if not trust_pickle:
         raise UntrustedPickleError(
-            f"{path}: is a pickle, and opening a pickle runs code stored in it. If you trust this file, pass "
-            "trust_pickle=True (CLI: --trust-pickle); better, convert it once with "
-            "`pdiff archive convert SRC DST.safetensors --trust-pickle` and use the safe copy."
+            f"{path}: is a pickle, and opening a pickle runs code stored in it (if you trust this file, pass "
+            "--trust-pickle, or trust_pickle=True: in a pdiff fit config data.init_args.trust_pickle: true; "
+            "better, convert it once with `pdiff archive convert SRC DST.safetensors --trust-pickle` and use the "
+            "safe copy)"
         )
     try:
         obj = _unpickle(path)
@@ -199,12 +214,37 @@ def _numbered(columns: Sequence[str], prefix: str) -> list[str]:
     pat = re.compile(rf"^{re.escape(prefix)}_(\d+)$")
     found = [(int(m.group(1)), c) for c in columns if (m := pat.match(str(c)))]
     found.sort()
-    if [i for i, _ in found] != list(range(len(found))):
-        raise ValueError(f"columns {prefix}_i are not numbered 0..{len(found) - 1}")
+    indices = [i for i, _ in found]
+    if indices != list(range(len(found))):
+        gap = next(i for i in range(indices[-1] + 1) if i not in indices)
+        raise ValueError(
+            f"column {prefix}_{gap} is missing (the file has {len(found)} {prefix}_i columns up to "
+            f"{prefix}_{indices[-1]})"
+        )
     return [c for _, c in found]
 
 
-def _from_dataframe(df: Any, path: Path, hints: _Hints) -> Archive:
+def _numeric(df: Any, cols: Sequence[str], path: Path, csv: bool) -> np.ndarray:
+    """``df[cols]`` as float32; a cell that is not a number is named by column and row."""
+    try:
+        return df[list(cols)].to_numpy(dtype=np.float32)
+    except (TypeError, ValueError):
+        pass
+    import pandas as pd
+
+    for c in cols:
+        column = df[c]
+        bad = (pd.to_numeric(column, errors="coerce").isna() & column.notna()).to_numpy()
+        if bad.any():
+            r = int(np.flatnonzero(bad)[0])
+            where = f"row {r}" + (f" (line {r + 2} of the file)" if csv else "")
+            raise ArchiveError(
+                f"{path}: column {c}, {where}: {column.iloc[r]!r} is not a number (fix or drop that row)"
+            )
+    raise ArchiveError(f"{path}: columns {cols[0]}..{cols[-1]} hold values that are not numbers")
+
+
+def _from_dataframe(df: Any, path: Path, hints: _Hints, csv: bool = False) -> Archive:
     cols = [str(c) for c in df.columns]
     try:
         sol_cols = _numbered(cols, "solution")
@@ -219,9 +259,9 @@ def _from_dataframe(df: Any, path: Path, hints: _Hints) -> Archive:
         raise ArchiveError(f"{path}: missing columns {missing} (found: {cols[:8]}{'...' if len(cols) > 8 else ''})")
 
     columns = {
-        "solution": df[sol_cols].to_numpy(dtype=np.float32),
-        "measures": df[meas_cols].to_numpy(dtype=np.float32),
-        "objective": df["objective"].to_numpy(dtype=np.float32),
+        "solution": _numeric(df, sol_cols, path, csv),
+        "measures": _numeric(df, meas_cols, path, csv),
+        "objective": _numeric(df, ["objective"], path, csv)[:, 0],
     }
     extra: dict[str, np.ndarray] = {}
     if ppga:
@@ -230,13 +270,18 @@ def _from_dataframe(df: Any, path: Path, hints: _Hints) -> Archive:
         source = "ppga-dataframe"
     else:
         for name in sorted({c.rsplit("_", 1)[0] for c in cols if re.match(r"^.+_\d+$", c)} - {"solution", "measures"}):
-            extra[name] = df[_numbered(cols, name)].to_numpy()
+            try:
+                numbered = _numbered(cols, name)
+            except ValueError as e:
+                raise ArchiveError(f"{path}: {e}") from None
+            extra[name] = _numeric(df, numbered, path, csv) if name in _NUMERIC_EXTRAS else df[numbered].to_numpy()
         for c in cols:
             if c not in ("objective", "index", "threshold") and not re.match(r"^.+_\d+$", c):
-                extra[c] = df[c].to_numpy()
+                extra[c] = _numeric(df, [c], path, csv)[:, 0] if c in _NUMERIC_EXTRAS else df[c].to_numpy()
         source = "pyribs-dataframe"
     return _assemble(
-        path, columns, extra, None, hints, default_backend="brax-v1" if ppga else "spring", metadata={"source_format": source}
+        path, columns, extra, None, hints, default_backend="brax-v1" if ppga else "spring",
+        metadata={"source_format": source}, measure_columns=meas_cols,
     )
 
 
@@ -291,6 +336,7 @@ def _assemble(
     hints: _Hints,
     default_backend: str,
     metadata: dict[str, Any],
+    measure_columns: Sequence[str] | None = None,
 ) -> Archive:
     solutions, measures, objectives = columns["solution"], columns["measures"], columns["objective"]
     n, num_params = solutions.shape
@@ -319,7 +365,7 @@ def _assemble(
         obs_var = np.ones((n, obs_dim), np.float32)
         metadata = {**metadata, "obs_normalizer": "none recorded (identity)"}
     if grid is None:
-        grid = hints.grid(path, measures.shape[1])
+        grid = hints.grid(path, measures.shape[1], measure_columns)
     elif grid.measure_dim != measures.shape[1]:
         raise ArchiveError(f"{path}: grid has {grid.measure_dim} dims but the elites have {measures.shape[1]} measures")
     labels = None

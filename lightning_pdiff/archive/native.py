@@ -19,16 +19,17 @@ half-written archive in place of a good one.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from lightning_pdiff.archive.archive import Archive, ArchiveError, EnvInfo, GridSpec
+from lightning_pdiff.archive.files import WriteError, atomic_writer
 from lightning_pdiff.archive.spec import PolicySpec
 
 FORMAT_NAME = "lightning_pdiff.archive"
@@ -45,6 +46,7 @@ _DTYPES = {
     np.dtype("bool"): "BOOL",
 }
 _NP_DTYPES = {v: k for k, v in _DTYPES.items()}
+_FLOAT_ARRAYS = ("params", "measures", "objectives", "obs_mean", "obs_var")
 _CHUNK_ROWS = 4096
 _MAX_HEADER = 100 * 1024 * 1024
 
@@ -77,8 +79,11 @@ def save_archive(
 
     Raises:
         FileExistsError: ``path`` exists and ``overwrite`` is false.
+        WriteError: the file cannot be written (full disk, read-only folder, ...); ``path`` is left as it was.
     """
     path = Path(path)
+    if path.is_dir():
+        raise WriteError(path, OSError(errno.EISDIR, "it is a directory"))
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: already exists (pass overwrite=True / --overwrite to replace it)")
     arrays: dict[str, tuple[np.ndarray, np.dtype]] = {
@@ -118,24 +123,13 @@ def save_archive(
     raw = json.dumps(header, separators=(",", ":")).encode()
     raw += b" " * (-len(raw) % 8)  # safetensors pads the header to 8 bytes so arrays stay aligned
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(struct.pack("<Q", len(raw)))
-            f.write(raw)
-            for value, dtype in arrays.values():
-                for s in range(0, max(len(value), 1), _CHUNK_ROWS):
-                    block = np.ascontiguousarray(np.asarray(value[s : s + _CHUNK_ROWS]), dtype=dtype)
-                    f.write(block.astype(dtype.newbyteorder("<"), copy=False).tobytes())
-        # mkstemp makes the file private (0600); give it the permissions a plain open() would have.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_writer(path) as f:
+        f.write(struct.pack("<Q", len(raw)))
+        f.write(raw)
+        for value, dtype in arrays.values():
+            for s in range(0, max(len(value), 1), _CHUNK_ROWS):
+                block = np.ascontiguousarray(np.asarray(value[s : s + _CHUNK_ROWS]), dtype=dtype)
+                f.write(block.astype(dtype.newbyteorder("<"), copy=False).tobytes())
     return path
 
 
@@ -155,7 +149,14 @@ def load_archive_native(path: str | os.PathLike, mmap: bool = True) -> Archive:
     meta = header.pop("__metadata__", {})
     if meta.get("format") != FORMAT_NAME:
         raise ArchiveError(f"{path}: a safetensors file, but not a lightning_pdiff archive (no format tag)")
-    version = int(meta.get("format_version", -1))
+    raw_version = meta.get("format_version", "-1")
+    try:
+        version = int(raw_version)
+    except (TypeError, ValueError):
+        raise ArchiveError(
+            f"{path}: format_version {raw_version!r} in the header is not a number (the file is damaged or was "
+            "not written by lightning_pdiff; re-export it with `pdiff archive convert`)"
+        ) from None
     if version > FORMAT_VERSION or version < 1:
         raise ArchiveError(
             f"{path}: archive format version {version} is not supported (this release reads 1..{FORMAT_VERSION})"
@@ -195,6 +196,13 @@ def load_archive_native(path: str | os.PathLike, mmap: bool = True) -> Archive:
     missing = {"params", "measures", "objectives", "obs_mean", "obs_var"} - arrays.keys()
     if missing:
         raise ArchiveError(f"{path}: missing arrays {sorted(missing)}")
+    for name in _FLOAT_ARRAYS:
+        # Casting would hide a damaged or foreign file: integer "parameters" are not a policy.
+        if arrays[name].dtype.kind != "f":
+            raise ArchiveError(
+                f"{path}: {name} has dtype {arrays[name].dtype}, expected floating point (float32 or float16 "
+                "parameters; the file is damaged or was not written by lightning_pdiff)"
+            )
 
     params = arrays["params"]
     if params.dtype != np.float32:

@@ -7,17 +7,56 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from lightning_pdiff.archive import load_archive, save_archive
+from lightning_pdiff.archive.files import check_destination
+
+
+class PositiveInts(argparse.Action):
+    """``nargs="+"`` of positive whole numbers. Such an option takes every value after it, so given before a
+    positional argument (``--grid-dims 25 25 FILE``) it would swallow it: the refusal says where it goes."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, nargs="+", **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        numbers: list[int] = []
+        for i, value in enumerate(values):
+            try:
+                number = int(value)
+            except ValueError:
+                hint = ""
+                if numbers:
+                    rest = " ".join(values[i:])
+                    hint = (f" ({option_string} takes every value after it: put it after the other arguments, "
+                            f"e.g. {parser.prog} {rest} {option_string} {' '.join(map(str, numbers))})")
+                parser.error(f"{option_string}: {value!r} is not a whole number{hint}")
+            if number <= 0:
+                parser.error(f"{option_string}: {number} is not positive (give positive whole numbers)")
+            numbers.append(number)
+        setattr(namespace, self.dest, numbers)
+
+
+def env_name(value: str) -> str:
+    """An ``--env`` value: one of the registered envs."""
+    from lightning_pdiff.envs import ENV_SPECS
+
+    if value not in ENV_SPECS:
+        raise argparse.ArgumentTypeError(f"unknown env {value!r} (choose one of {', '.join(sorted(ENV_SPECS))})")
+    return value
 
 
 def add_read_options(p: argparse.ArgumentParser) -> None:
     """Options every command that reads an archive accepts."""
     p.add_argument("--trust-pickle", action="store_true", help="allow opening pickles (runs code from the file)")
-    p.add_argument("--env", help="env name, for files that do not record it (e.g. PPGA pickles)")
+    p.add_argument("--env", type=env_name, help="env name, for files that do not record it (e.g. PPGA pickles)")
     p.add_argument("--backend", help="Brax backend the elites were evaluated with, if the file does not say")
     p.add_argument("--episode-length", type=int, help="episode length, if the file does not say")
-    p.add_argument("--grid-dims", type=int, nargs="+", help="grid cells per measure, if the file does not say")
-    p.add_argument("--hidden-sizes", type=int, nargs="+", default=[128, 128], help="policy hidden widths")
+    p.add_argument("--grid-dims", action=PositiveInts, metavar="N",
+                   help="grid cells per measure, if the file does not say (after the file arguments)")
+    p.add_argument("--hidden-sizes", action=PositiveInts, default=[128, 128], metavar="H",
+                   help="policy hidden widths (after the file arguments)")
     p.add_argument("--drop-nonfinite", action="store_true", help="drop elites with NaN/Inf values instead of failing")
 
 
@@ -36,9 +75,9 @@ def read(args: argparse.Namespace, path: str):
 
 def refuse_existing(path: Path, overwrite: bool) -> None:
     """Refuse before any work starts: a long run must not end in a refusal, and an existing file is never
-    touched unless ``--overwrite`` says so."""
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: already exists (pass --overwrite to replace it)")
+    touched unless ``--overwrite`` says so. A directory, or a folder that cannot be written, is refused too
+    (:func:`~lightning_pdiff.archive.files.check_destination`)."""
+    check_destination(path, overwrite)
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -80,6 +119,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
 def cmd_generate(args: argparse.Namespace) -> int:
     from lightning_pdiff.qd.generator import generate
 
+    check_destination(args.out, overwrite=True)  # --resume/--overwrite decide about an existing file
     archive = generate(
         env=args.env,
         grid_dims=args.grid,
@@ -101,6 +141,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         num_emitters=args.num_emitters,
         learning_rate=args.learning_rate,
         threshold_min=args.threshold_min,
+        survivors_only=args.survivors_only,
         checkpoint_every=args.checkpoint_every,
     )
     state = archive.metadata["generator_state"]
@@ -117,16 +158,27 @@ def cmd_label(args: argparse.Namespace) -> int:
     import dataclasses
     from collections import Counter
 
+    from lightning_pdiff.archive.files import write_atomic
     from lightning_pdiff.data import save_labels_json
     from lightning_pdiff.qd.labels import label_archive
 
     out = Path(args.out)
-    refuse_existing(out, args.overwrite)
-    archive = read(args, args.archive)
-    labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed)
-    save_labels_json(labels, out)
     meta = out.with_suffix(".thresholds.json")
-    meta.write_text(json.dumps(dataclasses.asdict(thresholds), indent=1))
+    refuse_existing(out, args.overwrite)
+    refuse_existing(meta, args.overwrite)
+    archive = read(args, args.archive)
+    if args.from_json:
+        from lightning_pdiff.data.datamodules import read_partial_labels
+        from lightning_pdiff.qd.labels import propagate_labels
+
+        given = read_partial_labels(args.from_json, len(archive))
+        labels = propagate_labels(np.asarray(archive.measures), given)
+        save_labels_json(labels, out)
+        write_atomic(meta, json.dumps({"propagated_from": str(args.from_json), "hand_labelled": len(given)}))
+    else:
+        labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed)
+        save_labels_json(labels, out)
+        write_atomic(meta, json.dumps(dataclasses.asdict(thresholds), indent=1))
     counts = Counter(labels).most_common(8)
     print(f"wrote {out}: {len(labels)} labels, {len(set(labels))} distinct; most common:")
     for text, n in counts:
@@ -153,16 +205,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv.set_defaults(func=cmd_convert)
 
     gen = asub.add_parser("generate", help="make a real archive on Brax (MAP-Elites Iso+LineDD, or CMA-MAE)")
-    gen.add_argument("--env", default="walker2d")
-    gen.add_argument("--grid", type=int, nargs="+", default=[25, 25], help="cells per measure")
+    gen.add_argument("--env", type=env_name, default="walker2d")
+    gen.add_argument("--grid", action=PositiveInts, default=[25, 25], metavar="N", help="cells per measure")
     gen.add_argument("--iterations", type=int, default=100)
     gen.add_argument("--batch-size", type=int, default=128, help="candidates per iteration")
     gen.add_argument("--episodes", type=int, default=4, help="episodes per candidate (scored by the mean)")
     gen.add_argument("--episode-length", type=int, default=250)
     gen.add_argument("--backend", default="spring")
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--algorithm", choices=["iso_line", "cma_mae"], default="iso_line",
-                     help="MAP-Elites with Iso+LineDD, or CMA-MAE with a scalable ES")
+    gen.add_argument("--algorithm", choices=["iso_line", "cma_mae"], default="cma_mae",
+                     help="CMA-MAE with a scalable ES (default: 2.3x Iso+LineDD's QD score at equal budget on "
+                          "walker2d, 1000 steps), or MAP-Elites with Iso+LineDD (the shipped 25x25 archive's)")
     gen.add_argument("--iso-sigma", type=float, default=0.005, help="iso_line: isotropic mutation")
     gen.add_argument("--line-sigma", type=float, default=0.05, help="iso_line: line mutation")
     gen.add_argument("--es", choices=["sep_cma_es", "lm_ma_es", "openai_es"], default="sep_cma_es",
@@ -171,6 +224,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--num-emitters", type=int, default=2, help="cma_mae: emitters sharing the batch")
     gen.add_argument("--learning-rate", type=float, default=0.01, help="cma_mae: archive threshold learning rate")
     gen.add_argument("--threshold-min", type=float, default=0.0, help="cma_mae: the archive's lowest threshold")
+    gen.add_argument("--survivors-only", action="store_true",
+                     help="cma_mae: keep as elites only candidates alive at the end of every episode")
     gen.add_argument("--checkpoint-every", type=int, default=25, help="iterations between checkpoints")
     gen.add_argument("--out", required=True)
     gen.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
@@ -184,6 +239,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     lab.add_argument("--out", required=True, help="labels JSON ({elite index: label})")
     lab.add_argument("--episodes", type=int, default=4)
     lab.add_argument("--seed", type=int, default=0)
+    lab.add_argument("--from-json", metavar="HAND.json",
+                     help="hand-written labels {elite index: label} for some elites; every other elite gets the "
+                          "label of the nearest labelled elite in measure space (no rollouts)")
     lab.add_argument("--overwrite", action="store_true")
     add_read_options(lab)
     lab.set_defaults(func=cmd_label)

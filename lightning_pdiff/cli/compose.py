@@ -16,7 +16,9 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from lightning_pdiff.archive.files import WriteError, write_atomic
 from lightning_pdiff.cli.archive import add_read_options, read, refuse_existing
+from lightning_pdiff.cli.sample import add_text_encoder_option, finite_float
 
 if TYPE_CHECKING:  # the heavy modules (torch, JAX) are imported when the command runs, not by `pdiff --help`
     from lightning_pdiff.archive import Archive
@@ -44,14 +46,7 @@ def _archive_path(args: argparse.Namespace, loaded: LoadedModel) -> str:
     """``--archive``, else the archive recorded in the checkpoint (which must still exist)."""
     if args.archive is not None:
         return args.archive
-    if loaded.archive_path is None:
-        raise ValueError(f"{loaded.path}: does not record its training archive; pass --archive PATH")
-    if not Path(loaded.archive_path).exists():
-        raise FileNotFoundError(
-            f"{loaded.archive_path}: the training archive recorded in {loaded.path} does not exist; "
-            "pass --archive PATH"
-        )
-    return loaded.archive_path
+    return loaded.training_archive()
 
 
 def _condition_pool(args: argparse.Namespace, loaded: LoadedModel, archive: Archive) -> ConditionPool:
@@ -60,13 +55,14 @@ def _condition_pool(args: argparse.Namespace, loaded: LoadedModel, archive: Arch
     where = archive.source or "archive"
     if loaded.conditioning == "text":
         labels = label_pool(archive.labels, args.label_filter, args.label_exclude)
-        return ConditionPool("text", labels=labels)
+        return ConditionPool("text", labels=labels, protocol=args.protocol)
     if args.label_filter is not None or args.label_exclude is not None:
         raise ValueError(f"{loaded.path}: is conditioned on measures; --label-filter/--label-exclude need a text model")
     expected = int(loaded.model.hparams.measure_dim)
     if archive.measure_dim != expected:
         raise ValueError(f"{where}: has {archive.measure_dim} measures but {loaded.path} was trained on {expected}")
-    return ConditionPool("measures", measures=archive.measures)
+    return ConditionPool("measures", measures=archive.measures, protocol=args.protocol,
+                         ranges=archive.grid.ranges)
 
 
 def _env_and_backend(args: argparse.Namespace, archive: Archive) -> tuple[str, str]:
@@ -88,16 +84,32 @@ def _finite(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
-def _report(args: argparse.Namespace, loaded: LoadedModel, archive_path: str, env: str, backend: str,
-            pool: ConditionPool, result: CompositionResult, elapsed: dict[str, float]) -> dict[str, Any]:
-    """Everything ``report.json`` holds: the results, then what defines them (model, archive, settings)."""
-    hp = loaded.model.hparams
+def _rates(result: CompositionResult) -> dict[str, Any]:
+    """Success rate (mean, std and per trial) and mean episode length per trial of one composition run."""
     per_trial = result.success_rate_per_trial
-    mem_per_segment = result.mem_per_segment()
     return {
         "success_rate": float(per_trial.mean()),
         "success_rate_std": float(per_trial.std()),
         "success_rate_per_trial": [float(x) for x in per_trial],
+        "mean_length_per_trial": [float(x) for x in result.mean_length_per_trial],
+    }
+
+
+def _conditions_text(pool: ConditionPool) -> str:
+    if pool.protocol == "paper":
+        return ("one sequence per trial, uniform in the measure box" if pool.conditioning == "measures" else
+                "one sequence of distinct labels per trial")
+    return "archive elite measures" if pool.conditioning == "measures" else "archive distinct labels"
+
+
+def _report(args: argparse.Namespace, loaded: LoadedModel, archive_path: str, env: str, backend: str,
+            pool: ConditionPool, result: CompositionResult, elapsed: dict[str, float]) -> dict[str, Any]:
+    """Everything ``report.json`` holds: the results, then what defines them (model, archive, settings)."""
+    hp = loaded.model.hparams
+    mem_per_segment = result.mem_per_segment()
+    return {
+        "protocol": result.protocol,
+        **_rates(result),
         "num_trials": result.num_trials,
         "envs_per_trial": int(args.envs),
         "segments": result.segments,
@@ -112,7 +124,7 @@ def _report(args: argparse.Namespace, loaded: LoadedModel, archive_path: str, en
         "mean_error_in_measure": _finite(result.mem()),
         "mean_error_in_measure_per_segment": None if mem_per_segment is None else [_finite(x) for x in mem_per_segment],
         "conditioning": result.conditioning,
-        "conditions": "archive elite measures" if pool.conditioning == "measures" else "archive distinct labels",
+        "conditions": _conditions_text(pool),
         "num_conditions": len(pool),
         "labels": pool.labels,
         "label_filter": args.label_filter,
@@ -141,7 +153,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
     _check_settings(args)
     out = Path(args.out)
     refuse_existing(out / REPORT_NAME, args.overwrite)
-    loaded = load_generator(args.checkpoint)
+    loaded = load_generator(args.checkpoint, text_encoder=args.text_encoder)
     archive_path = _archive_path(args, loaded)
     archive = read(args, archive_path)
     pool = _condition_pool(args, loaded, archive)
@@ -155,9 +167,26 @@ def cmd_compose(args: argparse.Namespace) -> int:
                              args.guidance_scale, args.num_steps)
     elapsed = {"compile": compiled - start, "run": time.perf_counter() - compiled}
     report = _report(args, loaded, archive_path, env, backend, pool, result, elapsed)
-    out.mkdir(parents=True, exist_ok=True)
-    save_figure(measures_over_time_figure(result, num_envs=args.plot_envs), out / PLOT_NAME)
-    (out / REPORT_NAME).write_text(json.dumps(report, indent=1))
+    if args.with_baseline:
+        from lightning_pdiff.evaluation.compose import ArchiveBaseline
+
+        # The same seed: the same conditions and env resets, answered by the archive's own elites.
+        baseline = run_composition(ArchiveBaseline(archive), evaluator, pool, args.trials, args.success_fraction,
+                                   args.seed)
+        report["archive_baseline"] = {
+            **_rates(baseline),
+            "mean_episode_length": float(baseline.episode_lengths.mean()),
+            "reached_per_segment": [float(x) for x in baseline.reached_per_segment],
+            "mean_error_in_measure": _finite(baseline.mem()),
+            "answers": "nearest elite in measure space" if pool.conditioning == "measures" else
+                       "an elite with the label",
+        }
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        save_figure(measures_over_time_figure(result, num_envs=args.plot_envs), out / PLOT_NAME)
+    except OSError as e:
+        raise WriteError(out / PLOT_NAME, e) from e
+    write_atomic(out / REPORT_NAME, json.dumps(report, indent=1))
     mem = report["mean_error_in_measure"]
     print(
         f"composition success rate {report['success_rate']:.1%} +- {report['success_rate_std']:.1%} over "
@@ -165,6 +194,11 @@ def cmd_compose(args: argparse.Namespace) -> int:
         f"/{report['episode_length']}" + ("" if mem is None else f"; MEM {mem:.3f}") + f"; wrote {out / REPORT_NAME}",
         file=sys.stderr,
     )
+    if "archive_baseline" in report:
+        b = report["archive_baseline"]
+        print(f"archive baseline (same conditions and resets, the archive's own elites): success rate "
+              f"{b['success_rate']:.1%} +- {b['success_rate_std']:.1%}; mean episode length "
+              f"{b['mean_episode_length']:.0f}", file=sys.stderr)
     return 0
 
 
@@ -187,9 +221,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--label-filter", help="text models: only labels containing this substring (case-insensitive)")
     p.add_argument("--label-exclude", help="text models: drop labels containing this substring (case-insensitive)")
     p.add_argument("--seed", type=int, default=0, help="seed of the conditions, sampling noise and env resets")
-    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (default: the model's)")
+    p.add_argument("--guidance-scale", type=finite_float,
+                   help="classifier-free guidance scale (default: the model's)")
     p.add_argument("--num-steps", type=int, help="DDIM sampling steps (default: the model's)")
     p.add_argument("--plot-envs", type=int, default=4, help="episodes drawn in the plot")
+    p.add_argument("--protocol", choices=["archive", "paper"], default="archive",
+                   help="archive: conditions from archive elites, a new sequence per env, success per env; paper: "
+                        "the research code's, one sequence per trial (measures uniform in the measure box, or "
+                        "labels) shared by every env, a trial succeeds when its mean episode length exceeds "
+                        "--success-fraction")
+    p.add_argument("--with-baseline", action="store_true",
+                   help="also run the archive baseline: the same conditions and resets answered by the archive's "
+                        "own elites (nearest in measure space, or one with the label), reported beside the model")
+    add_text_encoder_option(p)
     # --env/--backend name the env the episodes run in (default: the archive's), besides reading hints.
     add_read_options(p)
     p.set_defaults(func=cmd_compose)

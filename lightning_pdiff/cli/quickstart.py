@@ -21,7 +21,7 @@ METRICS = ("reward_ratio", "measure_js_divergence", "mean_error_in_measure")
 def _fit(config: str, extra: list[str]) -> Any:
     from lightning_pdiff.cli.lightning import build_cli
 
-    return build_cli(["fit", "--config", config, *extra])
+    return build_cli(["fit", "--config", config, *extra], exit_on_error=False)
 
 
 def _rollout_metrics(cli: Any) -> dict[str, float]:
@@ -45,6 +45,8 @@ def last_checkpoint(trainer: Any) -> str:
 def cmd_quickstart(args: argparse.Namespace) -> int:
     import torch
 
+    from lightning_pdiff.archive.files import write_atomic
+
     # Measured on a 2-core machine: 10 LDM epochs took 11 s with two intra-op threads and 13 s with one when the
     # machine was idle, but 114 s with two and 14 s with one while other processes ran (JAX's rollouts among
     # them): one thread is the safe default for models this small.
@@ -59,7 +61,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
         "ldm": {"checkpoint": ldm_ckpt, "log_dir": ldm.trainer.logger.log_dir, **_rollout_metrics(ldm)},
     }
     root = Path(ldm.trainer.logger.save_dir)
-    (root / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_atomic(root / "summary.json", json.dumps(summary, indent=2))
     lines = ["", "quickstart finished (rollouts of the CVT subset, originals and generated policies side by side):"]
     for name in ("vae", "ldm"):
         s = summary[name]

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -20,7 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from lightning_pdiff.archive.files import WriteError, write_atomic
 from lightning_pdiff.cli.archive import add_read_options, read, refuse_existing
+from lightning_pdiff.cli.sample import add_text_encoder_option, finite_float
 
 REPORT = "report.json"
 
@@ -40,7 +40,7 @@ def _add_rollout_options(p: argparse.ArgumentParser) -> None:
 
 def add_sampling_options(p: argparse.ArgumentParser) -> None:
     """The LDM sampling settings a command may override."""
-    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance (default: the model's)")
+    p.add_argument("--guidance-scale", type=finite_float, help="classifier-free guidance (default: the model's)")
     p.add_argument("--num-steps", type=int, help="DDIM steps (default: the model's)")
 
 
@@ -54,6 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True, type=Path, help="a VAE or LDM checkpoint from pdiff fit")
     p.add_argument("--archive", help="archive to reconstruct (default: the one the model was trained on)")
     p.add_argument("--labels", type=Path, help="labels JSON {elite index: label} for a text model")
+    add_text_encoder_option(p)
     add_sampling_options(p)
     _add_rollout_options(p)
     add_read_options(p)
@@ -109,15 +110,12 @@ def model_compression(loaded: Any, archive: Any) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------- output
 def _write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` as JSON through a temporary file (the usual permissions; a failed write replaces nothing).
+
+    Raises:
+        WriteError: the file cannot be written.
+    """
+    write_atomic(path, json.dumps(data, indent=2, default=_json_default) + "\n")
 
 
 def _json_default(x: Any) -> Any:
@@ -133,10 +131,16 @@ def write_outputs(out: Path, report: dict[str, Any], results: list[Any], name: s
     from lightning_pdiff.evaluation.fidelity import report_figures
     from lightning_pdiff.evaluation.plots import save_figure
 
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise WriteError(out, e) from e
     figures = report_figures(results[0], name)
     for fig_name, fig in figures.items():
-        save_figure(fig, out / f"{fig_name}.png")
+        try:
+            save_figure(fig, out / f"{fig_name}.png")
+        except OSError as e:
+            raise WriteError(out / f"{fig_name}.png", e) from e
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter
 
@@ -173,9 +177,7 @@ def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
 def model_archive(args: argparse.Namespace, loaded: Any) -> tuple[str, Any]:
     """``(path, archive)``: ``--archive``, else the archive the checkpoint was trained on, checked to hold the
     model's policies."""
-    archive_path = args.archive or loaded.archive_path
-    if archive_path is None:
-        raise ValueError(f"{args.checkpoint}: records no training archive; pass --archive")
+    archive_path = args.archive or loaded.training_archive()
     archive = read(args, archive_path)
     spec = loaded.model.policy_spec
     if spec != archive.spec:
@@ -193,7 +195,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
     refuse_existing(args.out / REPORT, args.overwrite)
     settings = _settings(args)
-    loaded = load_model(args.checkpoint)
+    loaded = load_model(args.checkpoint, text_encoder=args.text_encoder)
     archive_path, archive = model_archive(args, loaded)
     model = loaded.model
     if args.labels is not None:

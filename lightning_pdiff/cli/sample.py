@@ -12,13 +12,14 @@ it comes from ``--env/--backend/--episode-length`` where given, else from the ar
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
-from lightning_pdiff.cli.archive import refuse_existing
+from lightning_pdiff.cli.archive import env_name, refuse_existing
 
 if TYPE_CHECKING:  # imported when used: building the `pdiff` parser must not load Lightning
     from lightning_pdiff.archive import Archive
@@ -27,6 +28,34 @@ if TYPE_CHECKING:  # imported when used: building the `pdiff` parser must not lo
 
 #: Seeds the evaluator (and so the rendered episode) accepts.
 MAX_SEED = 2**32
+
+
+def finite_float(value: str) -> float:
+    """A number that is not NaN or infinite (argparse's ``float`` accepts ``nan`` and ``inf``)."""
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"{value!r} is not a finite number (give finite values)")
+    return number
+
+
+def text_encoder_folder(value: str) -> str:
+    """A ``--text-encoder`` value: an existing folder."""
+    if not Path(value).is_dir():
+        raise argparse.ArgumentTypeError(
+            f"{value!r} is not a folder (pass a folder written by save_pretrained: the text encoder's config and "
+            "tokenizer)"
+        )
+    return value
+
+
+def add_text_encoder_option(p: argparse.ArgumentParser) -> None:
+    """``--text-encoder DIR`` of the commands that open a text-conditioned checkpoint."""
+    p.add_argument("--text-encoder", type=text_encoder_folder, metavar="DIR",
+                   help="text models: rebuild the encoder from this save_pretrained folder instead of the files "
+                   "the checkpoint carries (or, for older checkpoints, the encoder it names); never downloads")
 
 
 def _condition(args: argparse.Namespace, loaded: LoadedModel) -> dict[str, Any]:
@@ -55,9 +84,13 @@ def _training_archive(loaded: LoadedModel) -> tuple[Archive | None, str]:
     if loaded.archive_path is None:
         return None, "the checkpoint does not record its training archive"
     try:
-        return load_archive(loaded.archive_path), ""
+        path = loaded.training_archive()
+    except FileNotFoundError:
+        return None, f"its training archive {loaded.archive_path} is not found"
+    try:
+        return load_archive(path), ""
     except (ArchiveError, OSError) as e:
-        return None, f"its training archive cannot be read ({e})"
+        return None, f"its training archive cannot be read: {e}"
 
 
 def _env_settings(
@@ -154,7 +187,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
         refuse_existing(Path(args.render), args.overwrite)
     from lightning_pdiff.models.loading import load_generator
 
-    loaded = load_generator(args.checkpoint)
+    loaded = load_generator(args.checkpoint, text_encoder=args.text_encoder)
     condition = _condition(args, loaded)
     archive, why_no_archive = _training_archive(loaded)
     env = _env_settings(args, loaded, archive, why_no_archive)
@@ -181,15 +214,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sample", help="generate one policy and write it as a standalone file")
     p.add_argument("--checkpoint", required=True, help="a latent diffusion model checkpoint (pdiff fit)")
     condition = p.add_mutually_exclusive_group(required=True)
-    condition.add_argument("--measures", type=float, nargs="+", metavar="M", help="target measures (k values)")
+    condition.add_argument("--measures", type=finite_float, nargs="+", metavar="M", help="target measures (k values)")
     condition.add_argument("--text", help="text description of the behaviour (text-conditioned models)")
+    add_text_encoder_option(p)
     p.add_argument("--out", required=True, help="policy file to write (.safetensors)")
     p.add_argument("--overwrite", action="store_true", help="replace --out (and --render) if they exist")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (also the rendered episode's start state)")
-    p.add_argument("--guidance-scale", type=float, help="classifier-free guidance scale (default: the model's)")
+    p.add_argument("--guidance-scale", type=finite_float,
+                   help="classifier-free guidance scale (default: the model's)")
     p.add_argument("--num-steps", type=int, help="DDIM sampling steps (default: the model's)")
     p.add_argument("--render", metavar="HTML", help="also roll one episode in Brax and write its HTML replay")
-    p.add_argument("--env", help="env name (default: the training archive's)")
+    p.add_argument("--env", type=env_name, help="env name (default: the training archive's)")
     p.add_argument("--backend", help="Brax backend (default: the training archive's)")
     p.add_argument("--episode-length", type=int, help="episode length (default: the training archive's)")
     p.set_defaults(func=cmd_sample)

@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from lightning_pdiff.archive import Archive, ArchiveError, EnvInfo, GridSpec, PolicySpec, load_archive
+from lightning_pdiff.archive.files import write_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,19 +55,29 @@ class ParamStats:
         return cls(torch.from_numpy(mean.astype(np.float32)), torch.from_numpy(std.astype(np.float32)))
 
 
-def load_labels_json(path: str | Path, num_elites: int) -> list[str]:
-    """Read the research code's label file: a JSON object ``{elite index: label}`` covering every elite."""
+def read_partial_labels(path: str | Path, num_elites: int) -> dict[int, str]:
+    """Read a label file in the research code's form, ``{elite index: label}``, for some or all elites."""
     path = Path(path)
     try:
         raw = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ArchiveError(f"{path}: cannot read labels ({e})") from None
-    if not isinstance(raw, dict):
-        raise ArchiveError(f"{path}: labels must be a JSON object mapping elite index to label")
+    if not isinstance(raw, dict) or not raw:
+        raise ArchiveError(f"{path}: labels must be a non-empty JSON object mapping elite index to label")
     try:
         by_index = {int(k): str(v) for k, v in raw.items()}
     except ValueError:
         raise ArchiveError(f"{path}: label keys must be elite indices") from None
+    outside = sorted(i for i in by_index if not 0 <= i < num_elites)
+    if outside:
+        raise ArchiveError(f"{path}: elite index {outside[0]} is outside the archive's {num_elites} elites")
+    return by_index
+
+
+def load_labels_json(path: str | Path, num_elites: int) -> list[str]:
+    """Read the research code's label file: a JSON object ``{elite index: label}`` covering every elite."""
+    path = Path(path)
+    by_index = read_partial_labels(path, num_elites)
     missing = sorted(set(range(num_elites)) - by_index.keys())
     if missing:
         raise ArchiveError(f"{path}: no label for {len(missing)} elite(s) (first: {missing[0]})")
@@ -74,8 +85,20 @@ def load_labels_json(path: str | Path, num_elites: int) -> list[str]:
 
 
 def save_labels_json(labels: list[str], path: str | Path) -> None:
-    """Write labels in the research code's JSON form ``{elite index: label}``."""
-    Path(path).write_text(json.dumps({str(i): s for i, s in enumerate(labels)}, indent=1))
+    """Write labels in the research code's JSON form ``{elite index: label}`` (atomically: a failed write leaves
+    the file that was there)."""
+    write_atomic(path, json.dumps({str(i): s for i, s in enumerate(labels)}, indent=1))
+
+
+def record_archive(module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
+    """Put the trainer's data module's :attr:`ArchiveDataModule.archive_record` in a checkpoint being saved
+    (``checkpoint["archive"]``), so the checkpoint finds its archive from any folder."""
+    try:
+        datamodule = module.trainer.datamodule
+    except RuntimeError:  # not attached to a trainer
+        return
+    if isinstance(datamodule, ArchiveDataModule):
+        checkpoint["archive"] = dict(datamodule.archive_record)
 
 
 def elite_batch(archive: Archive, indices: np.ndarray, device: torch.device | str = "cpu") -> dict[str, Any]:
@@ -159,10 +182,22 @@ class ArchiveDataModule(L.LightningDataModule):
     ) -> None:
         super().__init__()
         if batch_size <= 0:
-            raise ValueError(f"batch_size must be positive, got {batch_size}")
+            raise ValueError(
+                f"batch_size: {batch_size} is not a positive number of elites (set data.init_args.batch_size to the "
+                "global batch, e.g. 32)"
+            )
         if not 0.0 <= val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+            raise ValueError(
+                f"val_fraction: {val_fraction} is outside [0, 1) (set data.init_args.val_fraction to the share of "
+                "elites held out for validation, e.g. 0.1, or 0 for none)"
+            )
         self.save_hyperparameters()
+        #: Where the archive was read from, saved in the models' checkpoints: the path as given (relative to the
+        #: folder training ran in) and the absolute path, so a checkpoint finds its archive from any folder.
+        self.archive_record: dict[str, str] = {
+            "path": str(archive_path),
+            "absolute": str(Path(archive_path).resolve()),
+        }
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.val_fraction = val_fraction

@@ -109,6 +109,7 @@ class _RolloutKey:
     deterministic: bool
     allow_contactless: bool
     stop_block: int | None = None
+    posture: bool = False
 
 
 @dataclasses.dataclass
@@ -128,6 +129,9 @@ class EvalResult:
         nonfinite: ``(B,)`` True where an action, reward or observation was NaN/Inf before the episode ended.
         forward_distance: ``(B, E)`` x displacement of the torso (link 0) from reset to the first ``done``, m.
         dt: Simulated seconds per step (forward speed = distance / (length * dt)).
+        torso_height: ``(B, E)`` mean height of the torso (link 0) over the alive steps, m (``posture=True``
+            evaluators only, else ``None``).
+        torso_pitch: ``(B, E)`` its mean pitch, radians, positive nose down (``posture=True`` only).
     """
 
     objectives: np.ndarray
@@ -141,6 +145,8 @@ class EvalResult:
     nonfinite: np.ndarray
     forward_distance: np.ndarray
     dt: float
+    torso_height: np.ndarray | None = None
+    torso_pitch: np.ndarray | None = None
 
     @property
     def forward_speed(self) -> np.ndarray:
@@ -249,12 +255,19 @@ def _run_until_done(step: Callable[..., Any], init: dict[str, Any], episode_leng
     return final
 
 
+def torso_pitch(quat: jax.Array) -> jax.Array:
+    """Pitch (rotation about the y axis, radians, positive nose down) of a ``(w, x, y, z)`` unit quaternion."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    return jnp.arcsin(jnp.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+
+
 def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, episode_length: int,
-                   deterministic: bool, stop_block: int | None = None) -> Callable[..., Any]:
+                   deterministic: bool, stop_block: int | None = None, posture: bool = False) -> Callable[..., Any]:
     """The un-jitted batched rollout ``(params (B,P), mean (B,o), var (B,o), seeds (B,) uint32) -> dict``.
 
     ``stop_block``: step in blocks of that many steps and stop once every episode of the batch is done
-    (:func:`_run_until_done`); ``None`` scans all ``episode_length`` steps.
+    (:func:`_run_until_done`); ``None`` scans all ``episode_length`` steps. ``posture``: also sum the torso's
+    height and pitch over the alive steps (a separate program: the default one is left exactly as it was).
     """
     k = env.measure_dim
 
@@ -306,10 +319,21 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
                     x_end=jnp.where(alive, nxt.pipeline_state.x.pos[0, 0], c["x_end"]),
                 ), None
 
+            run_step = step
+            if posture:
+                init.update(height_sum=jnp.zeros(()), pitch_sum=jnp.zeros(()))
+
+                def run_step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
+                    new, _ = step(c, t)
+                    x = new["state"].pipeline_state.x
+                    new["height_sum"] = c["height_sum"] + jnp.where(c["alive"], x.pos[0, 2], 0.0)
+                    new["pitch_sum"] = c["pitch_sum"] + jnp.where(c["alive"], torso_pitch(x.rot[0]), 0.0)
+                    return new, None
+
             if stop_block is None:
-                final, _ = jax.lax.scan(step, init, jnp.arange(episode_length, dtype=jnp.uint32))
+                final, _ = jax.lax.scan(run_step, init, jnp.arange(episode_length, dtype=jnp.uint32))
             else:
-                final = _run_until_done(step, init, episode_length, stop_block)
+                final = _run_until_done(run_step, init, episode_length, stop_block)
             final.pop("state")
             final.pop("alive")
             final["forward_distance"] = final.pop("x_end") - final.pop("x_start")
@@ -327,7 +351,7 @@ def _compiled_rollout(key: _RolloutKey) -> Callable[..., Any]:
         setup_compilation_cache()
         env = shared_env(key.env, key.backend, key.allow_contactless)
         rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic,
-                                 key.stop_block)
+                                 key.stop_block, key.posture)
         b, o = key.chunk, key.spec.obs_dim
         shapes = (
             jax.ShapeDtypeStruct((b, key.spec.num_params), jnp.float32),
@@ -407,6 +431,8 @@ class Evaluator:
         early_stop: Step in blocks of :data:`EARLY_STOP_BLOCK` and stop a compiled chunk once every episode in it
             is done, so a batch costs as many steps as its longest-lived episode, not ``episode_length``. The
             results are those of the full-length rollout (steps after ``done`` add nothing either way).
+        posture: Also report each episode's mean torso height and pitch (:attr:`EvalResult.torso_height`,
+            :attr:`EvalResult.torso_pitch`), e.g. for behaviour labels.
 
     Raises:
         ValueError: when the env's observation/action sizes differ from ``spec``, or the backend is refused.
@@ -425,6 +451,7 @@ class Evaluator:
         chunk_size: int | None = None,
         allow_contactless: bool = False,
         early_stop: bool = True,
+        posture: bool = False,
     ) -> None:
         if num_policies <= 0 or num_episodes <= 0 or episode_length <= 0:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
@@ -444,7 +471,7 @@ class Evaluator:
         self.chunk_size = int(chunk_size)
         self._key = _RolloutKey(env, backend, self.chunk_size, self.num_episodes, self.episode_length, spec,
                                 self.deterministic, allow_contactless,
-                                EARLY_STOP_BLOCK if early_stop else None)
+                                EARLY_STOP_BLOCK if early_stop else None, bool(posture))
 
     @property
     def measure_dim(self) -> int:
@@ -533,4 +560,13 @@ class Evaluator:
             nonfinite=nonfinite,
             forward_distance=np.where(bad_ep, np.nan, h["forward_distance"]).astype(np.float64),
             dt=self.env.dt,
+            **self._posture(h, lengths, bad_ep),
         )
+
+    @staticmethod
+    def _posture(h: dict[str, np.ndarray], lengths: np.ndarray, bad_ep: np.ndarray) -> dict[str, np.ndarray]:
+        if "height_sum" not in h:
+            return {}
+        steps = np.maximum(lengths, 1)
+        return {name: np.where(bad_ep, np.nan, h[f"{key}_sum"] / steps).astype(np.float64)
+                for name, key in (("torso_height", "height"), ("torso_pitch", "pitch"))}

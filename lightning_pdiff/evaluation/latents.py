@@ -53,6 +53,7 @@ def latent_recall(
     guidance_scale: float | None = None,
     num_steps: int | None = None,
     seed: int = 0,
+    sampler: str | None = None,
 ) -> dict[str, float]:
     """Sample one latent per elite of ``archive`` from a measure-conditioned
     :class:`~lightning_pdiff.models.ldm.LatentDiffusionModule` and report :func:`recall_statistics`.
@@ -67,5 +68,6 @@ def latent_recall(
         raise ValueError(f"the archive has {archive.measure_dim} measures, the model {model.hparams.measure_dim}")
     own = archive_latents(model, archive)
     measures = torch.from_numpy(np.array(archive.measures, dtype=np.float32))
-    sampled = model.sample_latents(measures=measures, guidance_scale=guidance_scale, num_steps=num_steps, seed=seed)
+    sampled = model.sample_latents(measures=measures, guidance_scale=guidance_scale, num_steps=num_steps, seed=seed,
+                                   sampler=sampler)
     return recall_statistics(sampled.flatten(1).to(own.device), own)

@@ -8,9 +8,12 @@ weight is checked to be finite before the model is built.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import pickle
+import tempfile
+from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +43,10 @@ class LoadedModel:
         model: The :class:`VAEModule` or :class:`LatentDiffusionModule`.
         path: The checkpoint file.
         kind: ``"vae"`` or ``"ldm"``.
-        archive_path: The archive the model was trained on, as its data module recorded it (``None`` if unknown).
+        archive_path: The archive the model was trained on, as its data module recorded it (``None`` if unknown);
+            a relative path is relative to the folder training ran in.
         epoch: Training epoch the checkpoint was written at.
+        archive_absolute: The same archive's absolute path, recorded beside it (``None`` in older checkpoints).
     """
 
     model: VAEModule | LatentDiffusionModule
@@ -49,6 +54,7 @@ class LoadedModel:
     kind: str
     archive_path: str | None
     epoch: int | None
+    archive_absolute: str | None = None
 
     @property
     def conditioning(self) -> str | None:
@@ -57,27 +63,70 @@ class LoadedModel:
             return str(self.model.hparams.conditioning)
         return None
 
+    def training_archive(self) -> str:
+        """The recorded training archive, found from here: the path as recorded, else its recorded absolute path.
 
-def _read(path: Path, map_location: str | torch.device) -> dict[str, Any]:
+        Raises:
+            CheckpointError: the checkpoint records no archive.
+            FileNotFoundError: neither path exists; the message says that this is the checkpoint's recorded
+                archive and that ``--archive`` overrides it.
+        """
+        if self.archive_path is None:
+            raise CheckpointError(f"{self.path}: does not record its training archive (pass --archive PATH)")
+        for candidate in (self.archive_path, self.archive_absolute):
+            if candidate is not None and Path(candidate).exists():
+                return candidate
+        looked = []
+        if not Path(self.archive_path).is_absolute():
+            looked.append(f"not relative to {Path.cwd()} (a recorded relative path is relative to the folder "
+                          "training ran in)")
+        if self.archive_absolute is not None and self.archive_absolute != self.archive_path:
+            looked.append(f"not at its recorded absolute path {self.archive_absolute}")
+        raise FileNotFoundError(
+            f"{self.archive_path}: the training archive recorded in {self.path} is not found"
+            + (": " + ", ".join(looked) if looked else "")
+            + " (pass --archive PATH to use a copy of it)"
+        )
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", what: str = "checkpoint",
+                    lightning_model: bool = True) -> dict[str, Any]:
+    """Read a checkpoint with ``torch.load(weights_only=True)``: no code from the file ever runs.
+
+    Args:
+        path: The file.
+        map_location: Where tensors go.
+        what: How messages call the file (``"checkpoint"``, ``"VAE checkpoint"``, ...).
+        lightning_model: Also require a Lightning checkpoint of a model (``state_dict`` and hyperparameters).
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: a directory, not a PyTorch checkpoint, truncated, or holding objects other than tensors
+            and plain values (refused, not unpickled).
+    """
+    path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
+        raise FileNotFoundError(f"{path}: no such {what}")
     if path.is_dir():
-        raise CheckpointError(f"{path}: is a directory, not a checkpoint file (look in its checkpoints/ folder)")
+        raise CheckpointError(f"{path}: is a directory, not a {what} file (look in its checkpoints/ folder)")
     with open(path, "rb") as f:
         magic = f.read(4)
     # torch.save writes a zip archive (or, in old versions, a pickle, which starts with the PROTO opcode).
     if magic[:4] != b"PK\x03\x04" and magic[:1] != b"\x80":
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (neither a zip archive nor a pickle)")
+        raise CheckpointError(f"{path}: not a readable PyTorch {what} (neither a zip archive nor a pickle)")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError:
         raise CheckpointError(
             f"{path}: holds objects other than tensors and plain values; it was not unpickled, since loading it "
-            "could run code from the file. Checkpoints written by pdiff fit never do"
+            "could run code from the file (checkpoints written by pdiff fit never do)"
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt?): {e}") from None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
+        reason = (str(e).strip().splitlines() or [type(e).__name__])[0].split(". ")[0].rstrip(".")
+        raise CheckpointError(f"{path}: not a readable PyTorch {what} (truncated or corrupt?): {reason}") from None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
+    if lightning_model and "hyper_parameters" not in ckpt:
         raise CheckpointError(f"{path}: not a Lightning checkpoint of a lightning_pdiff model (no state_dict/hparams)")
     return ckpt
 
@@ -92,60 +141,240 @@ def _model_class(path: Path, hparams: dict[str, Any]) -> type:
     return LatentDiffusionModule if "vae_checkpoint" in hparams else VAEModule
 
 
-def _check_finite(path: Path, state_dict: dict[str, torch.Tensor]) -> None:
+def restoring_from(module: Any) -> str:
+    """The checkpoint file a LightningModule is being restored from, for messages (``trainer.ckpt_path``)."""
+    try:
+        path = module.trainer.ckpt_path
+    except RuntimeError:  # not attached to a trainer: load_from_checkpoint
+        path = None
+    return str(path) if path else "checkpoint"
+
+
+#: Buffers that are NaN until fitted; a training run refits them, so resuming from such a checkpoint is fine.
+REFITTED_BUFFERS = ("latent_scale",)
+
+
+def check_finite(where: str | Path, state_dict: Mapping[str, Any], unfitted_ok: Collection[str] = ()) -> None:
+    """Refuse a state dict with a NaN/Inf tensor, naming it.
+
+    Args:
+        where: The file, for the message.
+        state_dict: ``{name: tensor}`` (other values are skipped).
+        unfitted_ok: Names whose NaN means "not fitted yet" and is accepted (e.g. when training will refit them).
+
+    Raises:
+        CheckpointError: the first non-finite tensor, by name.
+    """
     for name, value in state_dict.items():
         if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            if name == "latent_scale":
-                raise CheckpointError(f"{path}: the latent scale was never fitted (the model was not trained)")
+            if name in REFITTED_BUFFERS:
+                if name in unfitted_ok and bool(torch.isnan(value).all()):
+                    continue
+                raise CheckpointError(f"{where}: the latent scale was never fitted (the model was not trained)")
             bad = int((~torch.isfinite(value)).sum())
-            raise CheckpointError(f"{path}: weight {name} has {bad} non-finite values (NaN/Inf); training diverged")
+            raise CheckpointError(
+                f"{where}: weight {name} has {bad} non-finite values (NaN/Inf); training diverged or the file is "
+                "damaged (use an earlier checkpoint)"
+            )
 
 
-def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> LoadedModel:
+def check_checkpoint_finite(where: str | Path, checkpoint: Mapping[str, Any],
+                            unfitted_ok: Collection[str] = ()) -> None:
+    """:func:`check_finite` on a checkpoint's weights and on its optimizer states (a NaN Adam moment spreads to
+    every weight at the next step of a resumed run).
+
+    Raises:
+        CheckpointError: naming the first non-finite tensor.
+    """
+    check_finite(where, checkpoint.get("state_dict") or {}, unfitted_ok)
+    for i, optimizer in enumerate(checkpoint.get("optimizer_states") or []):
+        states = optimizer.get("state", {}) if isinstance(optimizer, Mapping) else {}
+        for param, moments in states.items():
+            for key, value in (moments.items() if isinstance(moments, Mapping) else ()):
+                if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                    bad = int((~torch.isfinite(value)).sum())
+                    raise CheckpointError(
+                        f"{where}: optimizer state {key} of parameter {param} (optimizer {i}) has {bad} non-finite "
+                        "values (NaN/Inf); training diverged or the file is damaged (use an earlier checkpoint)"
+                    )
+
+
+def _names(names: list[str], limit: int = 3) -> str:
+    return ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def state_mismatch(expected: Mapping[str, Any], found: Mapping[str, Any]) -> str:
+    """What keeps ``found`` (a checkpoint's state dict) from loading into a model whose state is ``expected``:
+    missing and unexpected tensors and shape differences, by name, on one line; empty when it fits."""
+    def tensors(d: Mapping[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in d.items() if not k.endswith("._extra_state") and k != "_extra_state"}
+
+    want, got = tensors(expected), tensors(found)
+    missing = sorted(set(want) - set(got))
+    unexpected = sorted(set(got) - set(want))
+    shapes = [
+        f"{k} is {tuple(got[k].shape)} in the file but {tuple(want[k].shape)} in the model"
+        for k in sorted(set(want) & set(got))
+        if torch.is_tensor(got[k]) and torch.is_tensor(want[k]) and got[k].shape != want[k].shape
+    ]
+    parts = []
+    if missing:
+        parts.append(f"missing {len(missing)} tensor(s): {_names(missing)}")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected tensor(s): {_names(unexpected)}")
+    if shapes:
+        parts.append("; ".join(shapes[:3]) + (f"; and {len(shapes) - 3} more shapes differ" if len(shapes) > 3 else ""))
+    return "; ".join(parts)
+
+
+def _carried_encoder(state: Mapping[str, Any]) -> tuple[str, Any] | None:
+    """``(key, extra state)`` of the text encoder a checkpoint carries, if any."""
+    from lightning_pdiff.models.ldm.conditioners import CARRIED_ENCODER_FORMAT
+
+    for key, value in state.items():
+        if key.endswith("._extra_state") and isinstance(value, Mapping):
+            if value.get("format") == CARRIED_ENCODER_FORMAT:
+                return key, value
+    return None
+
+
+@contextlib.contextmanager
+def _text_encoder_source(
+    path: Path, state: Mapping[str, Any], text_encoder: str | Path | None
+) -> Iterator[str | None]:
+    """The folder a text model's encoder is rebuilt from (``None``: use the recorded name, local files only):
+    ``text_encoder`` if given, else a temporary folder of the files and weights the checkpoint carries."""
+    from lightning_pdiff.models.ldm.conditioners import carried_encoder_files, write_encoder_folder
+
+    if text_encoder is not None:
+        if not Path(text_encoder).is_dir():
+            raise CheckpointError(f"{text_encoder}: no such text encoder folder (pass a folder written by "
+                                  "save_pretrained, holding the encoder's config and tokenizer)")
+        yield str(text_encoder)
+        return
+    carried = _carried_encoder(state)
+    if carried is None:
+        yield None  # the recorded name, looked up on this machine only
+        return
+    key, extra = carried
+    try:
+        files = carried_encoder_files(extra)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e} (the file is damaged or was not written by lightning_pdiff)") from None
+    prefix = key[: -len("_extra_state")] + "encoder."
+    weights = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix) and torch.is_tensor(v)}
+    with tempfile.TemporaryDirectory(prefix="pdiff_text_encoder_") as folder:
+        write_encoder_folder(folder, files, weights)
+        yield folder
+
+
+def _build(path: Path, cls: type, kwargs: dict[str, Any], state: Mapping[str, Any]) -> Any:
+    try:
+        model = cls(**kwargs)
+    except CheckpointError:
+        raise
+    except (TypeError, ValueError, KeyError) as e:
+        reason = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"{path}: its hyperparameters do not build a {cls.__name__}: {reason}") from None
+    problems = state_mismatch(model.state_dict(), state)
+    if problems:
+        raise CheckpointError(
+            f"{path}: its weights do not fit the {cls.__name__} its hyperparameters describe: {problems} (the file "
+            "was edited, or written by another version of lightning_pdiff)"
+        )
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, ValueError) as e:
+        reason = " ".join(str(e).split())
+        raise CheckpointError(f"{path}: does not load into {cls.__name__}: {reason}") from None
+    return model
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu",
+               text_encoder: str | Path | None = None) -> LoadedModel:
     """Restore a VAE or LDM checkpoint written by ``pdiff fit`` (or any Lightning run of these classes).
 
     A diffusion model is self-contained: its VAE's hyperparameters and weights are inside it, so the VAE file it
-    was trained from is not needed.
+    was trained from is not needed. A text model's checkpoint carries its encoder (config, tokenizer files and
+    weights), which is rebuilt from it offline; no model hub is ever contacted, whatever the checkpoint names.
+    Checkpoints written before the encoder travelled load the encoder named in their hyperparameters from a local
+    folder or the Hugging Face cache only, or from ``text_encoder``.
+
+    Args:
+        path: The checkpoint.
+        map_location: Device of the returned model.
+        text_encoder: Folder (``save_pretrained``) to rebuild a text model's encoder from instead (config and
+            tokenizer; the fine-tuned weights still come from the checkpoint).
 
     Raises:
         FileNotFoundError: no such file.
         CheckpointError: not a readable checkpoint, not one of this package's models, refused by
-            ``weights_only`` loading, or holding non-finite weights.
+            ``weights_only`` loading, holding non-finite weights, weights that do not fit, or a text encoder that
+            is not here.
     """
+    from lightning_pdiff.models.ldm.conditioners import (
+        DEFAULT_TEXT_ENCODER,
+        TextEncoderUnavailableError,
+        local_text_encoder,
+    )
+
     path = Path(path)
-    ckpt = _read(path, map_location)
+    ckpt = read_checkpoint(path, map_location)
     hparams = dict(ckpt["hyper_parameters"])
     cls = _model_class(path, hparams)
     state = ckpt["state_dict"]
-    _check_finite(path, state)
+    check_finite(path, state)
     accepted = inspect.signature(cls.__init__).parameters
     kwargs = {k: v for k, v in hparams.items() if k in accepted and k != "self"}
     if cls is LatentDiffusionModule and kwargs.get("vae_hparams") is None:
         raise CheckpointError(f"{path}: this diffusion checkpoint does not record its VAE's hyperparameters")
-    try:
-        model = cls(**kwargs)
-        model.load_state_dict(state)
-    except (TypeError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: does not match {cls.__name__}: {str(e).splitlines()[0]}") from None
+    pretrained_text = kwargs.get("conditioning") == "text" and not kwargs.get("text_encoder_config")
+    if cls is LatentDiffusionModule and pretrained_text:
+        recorded = {k: kwargs[k] for k in ("text_encoder", "local_files_only") if k in kwargs}
+        name = str(kwargs.get("text_encoder", DEFAULT_TEXT_ENCODER))
+        try:
+            with _text_encoder_source(path, state, text_encoder) as source:
+                # Never the network: an untrusted checkpoint must not make this machine contact a hub, so a
+                # recorded name is only looked up in local folders and the local cache.
+                folder = source or local_text_encoder(name)
+                if folder is None:
+                    raise CheckpointError(
+                        f"{path}: its text encoder {name!r} is not on this machine, and the checkpoint does not "
+                        "carry it (written before checkpoints carried their encoder) (pass --text-encoder DIR, a "
+                        "folder with that encoder's save_pretrained files, or put it in the Hugging Face cache)"
+                    )
+                model = _build(path, cls, {**kwargs, "text_encoder": folder, "local_files_only": True}, state)
+        except TextEncoderUnavailableError as e:
+            raise CheckpointError(f"{path}: its text encoder cannot be rebuilt: {e}") from None
+        model.hparams.update(recorded)  # what it was trained with, not the temporary folder
+    else:
+        model = _build(path, cls, kwargs, state)
     model.to(map_location).eval()
     data = ckpt.get("datamodule_hyper_parameters") or {}
     archive = data.get("archive_path")
+    record = ckpt.get("archive")
+    absolute = None
+    # The absolute path belongs to the relative one it was recorded beside.
+    if isinstance(record, Mapping) and archive is not None and record.get("path") == str(archive):
+        absolute = record.get("absolute") if isinstance(record.get("absolute"), str) else None
     return LoadedModel(
         model=model,
         path=path,
         kind="ldm" if cls is LatentDiffusionModule else "vae",
         archive_path=None if archive is None else str(archive),
         epoch=ckpt.get("epoch"),
+        archive_absolute=absolute,
     )
 
 
-def load_generator(path: str | Path, map_location: str | torch.device = "cpu") -> LoadedModel:
+def load_generator(path: str | Path, map_location: str | torch.device = "cpu",
+                   text_encoder: str | Path | None = None) -> LoadedModel:
     """:func:`load_model` for commands that generate policies for new conditions: a VAE is refused.
 
     Raises:
         ValueError: the checkpoint is a VAE's (it reconstructs given policies but cannot sample new ones).
     """
-    loaded = load_model(path, map_location)
+    loaded = load_model(path, map_location, text_encoder)
     if loaded.kind != "ldm":
         raise CheckpointError(
             f"{path}: is a {loaded.kind.upper()} checkpoint, which cannot sample policies on its own; "

@@ -114,6 +114,10 @@ class GeneratorConfig:
         return d
 
 
+#: The smallest variance the running normaliser reports.
+VAR_FLOOR = 1e-8
+
+
 class RunningObsStats:
     """Running mean/variance of raw observations (parallel-moments merge, float64)."""
 
@@ -128,7 +132,8 @@ class RunningObsStats:
         if n <= 0:
             return
         b_mean = total.sum(0) / n
-        b_var = np.maximum(total_sq.sum(0) / n - b_mean**2, 0.0)
+        # Floored: an observation that never changes must not get a zero variance (archives refuse those).
+        b_var = np.maximum(total_sq.sum(0) / n - b_mean**2, VAR_FLOOR)
         if self.count == 0:
             self.count, self.mean, self.var = n, b_mean, b_var
             return
@@ -284,8 +289,15 @@ class ArchiveGenerator:
         free = ("iterations", "checkpoint_every")
         saved = {k: v for k, v in (ckpt.metadata.get("generator_config") or {}).items() if k not in free}
         wanted = {k: v for k, v in self.config.to_dict().items() if k not in free}
-        if state is None or saved != wanted:
-            raise ArchiveError(f"{path}: checkpoint was made with different settings; refusing to resume from it")
+        if state is None:
+            raise ArchiveError(f"{path}: is not a generator checkpoint (no generator_state); refusing to resume "
+                               "from it (pass --overwrite to start a new run in its place)")
+        if saved != wanted:
+            changed = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
+            shown = ", ".join(f"{k}: {saved.get(k, 'unset')!r} in the checkpoint, {wanted.get(k, 'unset')!r} now"
+                              for k in changed[:3]) + (f", and {len(changed) - 3} more" if len(changed) > 3 else "")
+            raise ArchiveError(f"{path}: checkpoint was made with different settings ({shown}); refusing to resume "
+                               "from it (rerun with the checkpoint's settings, or pass --overwrite to start afresh)")
         fields = dict(
             obs_mean=ckpt.obs_mean, obs_var=ckpt.obs_var, traj_length=ckpt.traj_lengths,
             # Checkpoints from before min_length was recorded: the mean length is the best estimate.

@@ -21,7 +21,7 @@ import torch
 
 from lightning_pdiff.archive.archive import Archive
 from lightning_pdiff.archive.spec import PolicySpec
-from lightning_pdiff.data.datamodules import ArchiveDataModule
+from lightning_pdiff.data.datamodules import ArchiveDataModule, record_archive
 from lightning_pdiff.diffusion.schedulers import BetaSchedule, DDPMScheduler, PredictionType
 from lightning_pdiff.models.ldm.conditioners import (
     DEFAULT_TEXT_ENCODER,
@@ -29,7 +29,7 @@ from lightning_pdiff.models.ldm.conditioners import (
     MeasureConditioner,
     TextConditioner,
 )
-from lightning_pdiff.models.ldm.unet import ConditionalUNet, LatentDiffusion
+from lightning_pdiff.models.ldm.unet import ConditionalUNet, LatentDiffusion, SamplerKind
 from lightning_pdiff.models.optim import LRSchedule, scheduled
 from lightning_pdiff.models.protocols import GeneratedPolicies
 from lightning_pdiff.models.vae.lightning_module import VAEModule
@@ -67,6 +67,8 @@ class LatentDiffusionModule(L.LightningModule):
         dropout: Dropout in the UNet ResBlocks.
         condition_embedding: Add the condition to the UNet's time embedding too (see
             :class:`~lightning_pdiff.models.ldm.unet.ConditionalUNet`); False is the paper's UNet.
+        unet_options: Further :class:`~lightning_pdiff.models.ldm.unet.ConditionalUNet` arguments (None: our
+            layout); ``conf/paper/`` passes ``RESEARCH_UNET``'s, the research code's network.
         measure_hidden: Hidden width of the measure encoder (paper: 256).
         measure_fourier_features: Random Fourier features of the measures fed to the measure encoder (0: raw
             measures, the paper's encoder); see
@@ -92,8 +94,10 @@ class LatentDiffusionModule(L.LightningModule):
         local_files_only: Load the text encoder without touching the network.
         cache_latents: Encode the elites once at the start of fitting (else per batch).
         encode_batch_size: Elites per VAE pass when encoding the archive.
-        num_sampling_steps: Default DDIM steps of :meth:`generate` (paper: 100).
+        num_sampling_steps: Default sampling steps of :meth:`generate` (paper: 100).
         eta: Default DDIM eta of :meth:`generate` (paper: 0).
+        sampler: Default sampler of :meth:`generate`: ``"ddim"`` (paper) or ``"dpm_solver"`` (DPM-Solver++(2M),
+            as accurate in far fewer steps; see ``benchmarks/ldm.py``).
         guidance_scale: Default classifier-free guidance scale of :meth:`generate`.
         vae_hparams: Filled in from ``vae_checkpoint`` and saved, so a checkpoint of this module rebuilds the
             VAE without the VAE file (its weights are in this module's state). Leave unset.
@@ -113,6 +117,7 @@ class LatentDiffusionModule(L.LightningModule):
         transformer_depth: int = 1,
         dropout: float = 0.0,
         condition_embedding: bool = False,
+        unet_options: dict[str, Any] | None = None,
         measure_hidden: int = 256,
         measure_fourier_features: int = 0,
         measure_fourier_scale: float = 10.0,
@@ -138,6 +143,7 @@ class LatentDiffusionModule(L.LightningModule):
         eta: float = 0.0,
         guidance_scale: float = 1.0,
         vae_hparams: dict[str, Any] | None = None,
+        sampler: SamplerKind = "ddim",
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -146,12 +152,16 @@ class LatentDiffusionModule(L.LightningModule):
         if vae_hparams is None:
             # Read the VAE's own hyperparameters from its file: when LightningCLI builds this module, a nested
             # `VAEModule.load_from_checkpoint` would record *this* module's config as the VAE's `hparams`.
+            from lightning_pdiff.models.loading import check_finite, read_checkpoint
+
             try:
-                ckpt = torch.load(vae_checkpoint, map_location="cpu", weights_only=True)
+                ckpt = read_checkpoint(vae_checkpoint, what="VAE checkpoint")
             except FileNotFoundError:
                 raise FileNotFoundError(
                     f"{vae_checkpoint}: no such VAE checkpoint (train one first: pdiff fit --config conf/<env>/vae.yaml)"
                 ) from None
+            # A NaN VAE would only show up later, as a latent scale that cannot be fitted.
+            check_finite(vae_checkpoint, ckpt["state_dict"])
             vae_hparams = _vae_arguments(ckpt.get("hyper_parameters", {}))
             self.hparams["vae_hparams"] = vae_hparams
             vae_module = VAEModule(**vae_hparams)
@@ -185,6 +195,7 @@ class LatentDiffusionModule(L.LightningModule):
             transformer_depth=transformer_depth,
             dropout=dropout,
             condition_embedding=condition_embedding,
+            **(unet_options or {}),
         )
         schedule = DDPMScheduler(num_train_steps, beta_schedule, beta_start, beta_end, prediction_type)
         self.diffusion = LatentDiffusion(unet, conditioner, schedule, cond_dropout)
@@ -211,6 +222,19 @@ class LatentDiffusionModule(L.LightningModule):
         super().train(mode)
         self.vae.eval()  # frozen: BatchNorm statistics must not move
         return self
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse NaN/Inf weights or optimizer states wherever a checkpoint is loaded (``--ckpt_path`` resume,
+        ``load_from_checkpoint``): training on would spread them to every weight. An unfitted latent scale is
+        accepted, since fitting refits it."""
+        from lightning_pdiff.models.loading import REFITTED_BUFFERS, check_checkpoint_finite, restoring_from
+
+        check_checkpoint_finite(restoring_from(self), checkpoint, unfitted_ok=REFITTED_BUFFERS)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Record the training archive's path as given and its absolute path (see
+        :attr:`~lightning_pdiff.data.ArchiveDataModule.archive_record`)."""
+        record_archive(self, checkpoint)
 
     def on_fit_start(self) -> None:
         # Lightning warns about every module in eval mode when training starts; the frozen VAE is meant to be.
@@ -379,6 +403,7 @@ class LatentDiffusionModule(L.LightningModule):
         eta: float | None = None,
         seed: int | None = 0,
         batch_size: int = 1024,
+        sampler: SamplerKind | None = None,
     ) -> torch.Tensor:
         """Sample VAE latents for conditions (arguments as :meth:`generate`).
 
@@ -391,13 +416,15 @@ class LatentDiffusionModule(L.LightningModule):
         gs = self.hparams.guidance_scale if guidance_scale is None else guidance_scale
         steps = self.hparams.num_sampling_steps if num_steps is None else num_steps
         eta = self.hparams.eta if eta is None else eta
+        kind = self.hparams.get("sampler", "ddim") if sampler is None else sampler
         # A CPU generator: the same seed gives the same noise on every device.
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         chunks = []
         with self._eval_mode():
             for s in range(0, len(conditions), batch_size):
                 chunk = conditions[s : s + batch_size]
-                chunks.append(self.diffusion.sample(chunk, self.latent_shape, gs, steps, eta, generator))
+                chunks.append(self.diffusion.sample(chunk, self.latent_shape, gs, steps, eta, generator,
+                                                    sampler=kind))
         return torch.cat(chunks) / self.latent_scale
 
     @torch.no_grad()
@@ -410,6 +437,7 @@ class LatentDiffusionModule(L.LightningModule):
         seed: int | None = 0,
         eta: float | None = None,
         batch_size: int = 1024,
+        sampler: SamplerKind | None = None,
     ) -> GeneratedPolicies:
         """Generate one policy per condition: DDIM in latent space, then the VAE decoder.
 
@@ -422,11 +450,12 @@ class LatentDiffusionModule(L.LightningModule):
                 give the same policies.
             eta: DDIM eta (default: the ``eta`` hyperparameter).
             batch_size: Conditions per sampling pass.
+            sampler: ``"ddim"`` or ``"dpm_solver"`` (default: the ``sampler`` hyperparameter).
 
         Returns:
             Flat PPGA-layout parameters ``(B, P)`` with obs means and variances ``(B, obs)``, archive units.
         """
-        latents = self.sample_latents(measures, texts, guidance_scale, num_steps, eta, seed, batch_size)
+        latents = self.sample_latents(measures, texts, guidance_scale, num_steps, eta, seed, batch_size, sampler)
         parts = [self.vae.decode(z) for z in latents.split(batch_size)]
         params, obs_mean, obs_var = (torch.cat(p) for p in zip(*parts))
         return GeneratedPolicies(params, obs_mean, obs_var)

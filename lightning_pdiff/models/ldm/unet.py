@@ -13,6 +13,16 @@ the channels on the way up, instead of 3x3 convs after nearest upsampling, and o
 two. At paper sizes that is 4.0 M parameters and 7.0 M multiply-adds per latent; the same layout with 3x3 convs
 throughout and nearest upsampling needs about 18 M.
 
+The research code's UNet (``ConditionalUNet(channels=64, n_res_blocks=1, channel_multipliers=[1, 2, 4], n_heads=4,
+d_cond=256, attention_levels=[])``) is available as options, all of which default to the design above
+(:data:`RESEARCH_UNET` sets them; ``conf/paper/`` uses it): skips from every input-side layer and one more up block
+per level than down (``skip_connections="all"``), a middle of one ResBlock and the transformer
+(``mid_res_blocks=1``), 3x3 stride-2 convs down and nearest upsampling + 3x3 conv up at constant width
+(``resample="3x3"``), padded 3x3 convs at every map size (``spatial_layers="conv3x3"``) and PyTorch's default
+initialisation (``zero_init=False``). At paper sizes that is 9,801,284 parameters, the research network's 9,868,444
+less its measure MLP (66,560, our :class:`~lightning_pdiff.models.ldm.conditioners.MeasureConditioner`) and its
+600 learned per-step loss log-variances (a term of its training objective, not of the network).
+
 Sampling evaluates the network through :class:`SamplingUNet`, the same function with the work that does not change
 across a sampling run's steps done once (see the notes above it); training uses the modules' forward.
 """
@@ -21,13 +31,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lightning_pdiff.diffusion.schedulers import DDIMScheduler, NoiseSchedule, sample_loop
+from lightning_pdiff.diffusion.schedulers import DDIMScheduler, DPMSolverScheduler, NoiseSchedule, sample_loop
+
+#: The samplers :meth:`LatentDiffusion.sample` offers.
+SamplerKind = Literal["ddim", "dpm_solver"]
 from lightning_pdiff.models.ldm.conditioners import Condition, Conditioner
 
 
@@ -95,11 +108,16 @@ class ChannelLinear(nn.Linear):
         return super().forward(x.movedim(1, -1)).movedim(-1, 1)
 
 
-def _map_layer(in_channels: int, out_channels: int, size: int) -> nn.Module:
-    """A 3x3 conv on maps larger than 2x2, else :class:`MapLinear`."""
-    if size <= 2:
+def _map_layer(in_channels: int, out_channels: int, size: int, dense_small_maps: bool = True) -> nn.Module:
+    """A 3x3 conv on maps larger than 2x2, else :class:`MapLinear` (a padded 3x3 conv at every size unless
+    ``dense_small_maps``)."""
+    if size <= 2 and dense_small_maps:
         return MapLinear(in_channels, out_channels, size)
     return nn.Conv2d(in_channels, out_channels, 3, padding=1)
+
+
+def _maybe_zero(module: nn.Module, zero: bool) -> nn.Module:
+    return _zero(module) if zero else module
 
 
 class ResBlock(nn.Module):
@@ -113,21 +131,33 @@ class ResBlock(nn.Module):
         norm_groups: GroupNorm groups.
         size: Height and width of the feature map: 3x3 convs above 2, :class:`MapLinear` layers at 2 and 1.
         dropout: Dropout before the second layer.
+        dense_small_maps: :class:`MapLinear` on 2x2 and 1x1 maps (False: padded 3x3 convs at every size).
+        zero_init: Start the second layer at zero, so the block starts as its skip path.
     """
 
     def __init__(
-        self, in_channels: int, out_channels: int, emb_dim: int, norm_groups: int, size: int, dropout: float = 0.0
+        self,
+        in_channels: int,
+        out_channels: int,
+        emb_dim: int,
+        norm_groups: int,
+        size: int,
+        dropout: float = 0.0,
+        dense_small_maps: bool = True,
+        zero_init: bool = True,
     ) -> None:
         super().__init__()
         self.in_layers = nn.Sequential(
-            _group_norm(norm_groups, in_channels), nn.SiLU(), _map_layer(in_channels, out_channels, size)
+            _group_norm(norm_groups, in_channels),
+            nn.SiLU(),
+            _map_layer(in_channels, out_channels, size, dense_small_maps),
         )
         self.emb_proj = nn.Linear(emb_dim, out_channels)
         self.out_layers = nn.Sequential(
             _group_norm(norm_groups, out_channels),
             nn.SiLU(),
             nn.Dropout(dropout),
-            _zero(_map_layer(out_channels, out_channels, size)),
+            _maybe_zero(_map_layer(out_channels, out_channels, size, dense_small_maps), zero_init),
         )
         self.skip = nn.Identity() if in_channels == out_channels else ChannelLinear(in_channels, out_channels)
 
@@ -201,12 +231,14 @@ class TransformerBlock(nn.Module):
 class SpatialTransformer(nn.Module):
     """Transformer blocks over the ``H * W`` positions of a feature map, conditioned by cross-attention."""
 
-    def __init__(self, channels: int, d_cond: int, num_heads: int, norm_groups: int, depth: int = 1) -> None:
+    def __init__(
+        self, channels: int, d_cond: int, num_heads: int, norm_groups: int, depth: int = 1, zero_init: bool = True
+    ) -> None:
         super().__init__()
         self.norm = _group_norm(norm_groups, channels)
         self.proj_in = nn.Linear(channels, channels)
         self.blocks = nn.ModuleList(TransformerBlock(channels, d_cond, num_heads) for _ in range(depth))
-        self.proj_out = _zero(nn.Linear(channels, channels))
+        self.proj_out = _maybe_zero(nn.Linear(channels, channels), zero_init)
 
     def forward(self, x: torch.Tensor, cond: Condition) -> torch.Tensor:
         """``(B, C, H, W)`` -> ``(B, C, H, W)``."""
@@ -217,16 +249,49 @@ class SpatialTransformer(nn.Module):
         return x + self.proj_out(h).transpose(1, 2).reshape(b, c, hgt, wid)
 
 
-def _downsample(channels: int, size: int) -> nn.Module:
-    """Halve a ``size x size`` map: a 2x2 stride-2 conv, or :class:`MapLinear` from a 2x2 map."""
-    return MapLinear(channels, channels, 2, 1) if size <= 2 else nn.Conv2d(channels, channels, 2, stride=2)
+class NearestUpsample(nn.Module):
+    """Double a map by nearest-neighbour interpolation, then a padded 3x3 conv (the research code's up layer)."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(F.interpolate(x, scale_factor=2, mode="nearest"))
 
 
-def _upsample(in_channels: int, out_channels: int, size: int) -> nn.Module:
-    """Double a ``size x size`` map: a 2x2 stride-2 transposed conv, or :class:`MapLinear` from a 1x1 map."""
-    if size <= 1:
+def _downsample(channels: int, size: int, resample: str = "2x2", dense_small_maps: bool = True) -> nn.Module:
+    """Halve a ``size x size`` map: a 2x2 stride-2 conv, or :class:`MapLinear` from a 2x2 map (``"2x2"``); a
+    padded 3x3 stride-2 conv (``"3x3"``)."""
+    if resample == "3x3":
+        return nn.Conv2d(channels, channels, 3, stride=2, padding=1)
+    if size <= 2 and dense_small_maps:
+        return MapLinear(channels, channels, 2, 1)
+    return nn.Conv2d(channels, channels, 2, stride=2)
+
+
+def _upsample(
+    in_channels: int, out_channels: int, size: int, resample: str = "2x2", dense_small_maps: bool = True
+) -> nn.Module:
+    """Double a ``size x size`` map: a 2x2 stride-2 transposed conv, or :class:`MapLinear` from a 1x1 map
+    (``"2x2"``); :class:`NearestUpsample` (``"3x3"``)."""
+    if resample == "3x3":
+        return NearestUpsample(in_channels, out_channels)
+    if size <= 1 and dense_small_maps:
         return MapLinear(in_channels, out_channels, 1, 2)
     return nn.ConvTranspose2d(in_channels, out_channels, 2, stride=2)
+
+
+SkipConnections = Literal["blocks", "all"]
+Resample = Literal["2x2", "3x3"]
+SpatialLayers = Literal["auto", "conv3x3"]
+
+#: The options that make :class:`ConditionalUNet` the research code's network (``algorithm/train.py`` of
+#: ``SumeetBatra/diffusion_models``); with the paper's sizes (the defaults) it has the research UNet's parameter
+#: count less its measure MLP and loss log-variances (see the module notes).
+RESEARCH_UNET: dict[str, Any] = dict(
+    skip_connections="all", mid_res_blocks=1, resample="3x3", spatial_layers="conv3x3", zero_init=False
+)
 
 
 def pooled_condition(cond: Condition) -> torch.Tensor:
@@ -256,6 +321,19 @@ class ConditionalUNet(nn.Module):
             embedding, so every ResBlock sees it, as class-conditional diffusion UNets do. The paper's UNet
             (False) sees the condition only through the middle transformer's cross-attention; on the shipped
             walker2d archive that learned the measure -> policy map about 2.5 times more slowly (see README).
+        skip_connections: ``"blocks"``: a skip from each down ResBlock to its mirror, ``num_res_blocks`` up blocks
+            per level; ``"all"`` (the research code, as LDM/ADM UNets): skips also from the input layer and every
+            downsampling layer, ``num_res_blocks + 1`` up blocks per level.
+        mid_res_blocks: ResBlocks in the middle: 2 (before and after the transformer), or 1 (before it: the
+            research code).
+        resample: ``"2x2"``: 2x2 stride-2 convs down, 2x2 stride-2 transposed convs up that halve the width to the
+            next level's; ``"3x3"`` (the research code): 3x3 stride-2 convs down, nearest upsampling + 3x3 conv up
+            at constant width.
+        spatial_layers: ``"auto"``: 3x3 convs on maps larger than 2x2, :class:`MapLinear` on 2x2 and 1x1 maps;
+            ``"conv3x3"`` (the research code): padded 3x3 convs at every size.
+        zero_init: Zero-initialise the layers that end residual branches (ResBlocks' second layers, the
+            transformer's output projection) and the output layer; False keeps PyTorch's default initialisation
+            (the research code).
     """
 
     def __init__(
@@ -271,10 +349,23 @@ class ConditionalUNet(nn.Module):
         transformer_depth: int = 1,
         dropout: float = 0.0,
         condition_embedding: bool = False,
+        skip_connections: SkipConnections = "blocks",
+        mid_res_blocks: int = 2,
+        resample: Resample = "2x2",
+        spatial_layers: SpatialLayers = "auto",
+        zero_init: bool = True,
     ) -> None:
         super().__init__()
         if not channel_mult or min(channel_mult) < 1 or num_res_blocks < 1 or model_channels < 1:
             raise ValueError("channel_mult, num_res_blocks and model_channels must be positive")
+        for name, value, allowed in (
+            ("skip_connections", skip_connections, ("blocks", "all")),
+            ("mid_res_blocks", mid_res_blocks, (1, 2)),
+            ("resample", resample, ("2x2", "3x3")),
+            ("spatial_layers", spatial_layers, ("auto", "conv3x3")),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
         factor = 2 ** (len(channel_mult) - 1)
         if sample_size < factor or sample_size % factor:
             raise ValueError(
@@ -289,44 +380,68 @@ class ConditionalUNet(nn.Module):
         self.cond_embed = nn.Linear(d_cond, emb_dim) if condition_embedding else None
         widths = [model_channels * m for m in channel_mult]
         sizes = [sample_size // 2**i for i in range(len(widths))]
-        self.conv_in = _map_layer(in_channels, model_channels, sample_size)
+        dense = spatial_layers == "auto"
+        self.skip_connections = skip_connections
+        self.conv_in = _map_layer(in_channels, model_channels, sample_size, dense)
+
+        def res_block(c_in: int, c_out: int, size: int) -> ResBlock:
+            return ResBlock(c_in, c_out, emb_dim, norm_groups, size, dropout, dense, zero_init)
 
         self.down_blocks = nn.ModuleList()
         self.downsamples = nn.ModuleList()
         ch = model_channels
+        # Widths of the skips, in the order the down path makes them (the up path takes them last first).
+        skip_widths = [ch] if skip_connections == "all" else []
         for i, w in enumerate(widths):
             blocks = nn.ModuleList()
             for _ in range(num_res_blocks):
-                blocks.append(ResBlock(ch, w, emb_dim, norm_groups, sizes[i], dropout))
+                blocks.append(res_block(ch, w, sizes[i]))
                 ch = w
+                skip_widths.append(ch)
             self.down_blocks.append(blocks)
-            self.downsamples.append(_downsample(ch, sizes[i]) if i < len(widths) - 1 else nn.Identity())
+            if i < len(widths) - 1:
+                self.downsamples.append(_downsample(ch, sizes[i], resample, dense))
+                if skip_connections == "all":
+                    skip_widths.append(ch)
+            else:
+                self.downsamples.append(nn.Identity())
 
-        self.mid_in = ResBlock(ch, ch, emb_dim, norm_groups, sizes[-1], dropout)
-        self.mid_attn = SpatialTransformer(ch, d_cond, num_heads, norm_groups, transformer_depth)
-        self.mid_out = ResBlock(ch, ch, emb_dim, norm_groups, sizes[-1], dropout)
+        self.mid_in = res_block(ch, ch, sizes[-1])
+        self.mid_attn = SpatialTransformer(ch, d_cond, num_heads, norm_groups, transformer_depth, zero_init)
+        self.mid_out = res_block(ch, ch, sizes[-1]) if mid_res_blocks == 2 else None
 
         self.up_blocks = nn.ModuleList()
         self.upsamples = nn.ModuleList()
+        up_per_level = num_res_blocks + (skip_connections == "all")
         for i in reversed(range(len(widths))):
             w = widths[i]
             blocks = nn.ModuleList()
-            for _ in range(num_res_blocks):
-                # Each up block takes the skip of the matching down block, deepest first.
-                blocks.append(ResBlock(ch + w, w, emb_dim, norm_groups, sizes[i], dropout))
+            for _ in range(up_per_level):
+                # Each up block takes the latest skip not yet taken, deepest first.
+                blocks.append(res_block(ch + skip_widths.pop(), w, sizes[i]))
                 ch = w
             self.up_blocks.append(blocks)
-            if i > 0:
+            if i == 0:
+                self.upsamples.append(nn.Identity())
+            elif resample == "3x3":
+                self.upsamples.append(_upsample(ch, ch, sizes[i], resample, dense))
+            else:
                 # Halving the channels on the way up (as the original UNet's up-convolution does) keeps the next
                 # level's concatenation, its most expensive input, at twice that level's width.
-                self.upsamples.append(_upsample(ch, widths[i - 1], sizes[i]))
+                self.upsamples.append(_upsample(ch, widths[i - 1], sizes[i], resample, dense))
                 ch = widths[i - 1]
-            else:
-                self.upsamples.append(nn.Identity())
+        assert not skip_widths
 
         self.out = nn.Sequential(
-            _group_norm(norm_groups, ch), nn.SiLU(), _zero(_map_layer(ch, in_channels, sample_size))
+            _group_norm(norm_groups, ch),
+            nn.SiLU(),
+            _maybe_zero(_map_layer(ch, in_channels, sample_size, dense), zero_init),
         )
+
+    @property
+    def skips_after_downsampling(self) -> bool:
+        """Whether the input layer and the downsampling layers also feed skips (``skip_connections="all"``)."""
+        return self.skip_connections == "all"
 
     def forward(self, x: torch.Tensor, timesteps: torch.Tensor, cond: Condition) -> torch.Tensor:
         """Predict the model output (noise, for epsilon prediction) at ``(x_t, t)`` under ``cond``.
@@ -351,13 +466,19 @@ class ConditionalUNet(nn.Module):
         # SiLU once here rather than in every block's projection of the same embedding.
         emb = F.silu(emb)
         h = self.conv_in(x)
-        skips = []
+        every = self.skips_after_downsampling
+        skips = [h] if every else []
         for blocks, down in zip(self.down_blocks, self.downsamples):
             for block in blocks:
                 h = block(h, emb)
                 skips.append(h)
-            h = down(h)
-        h = self.mid_out(self.mid_attn(self.mid_in(h, emb), cond), emb)
+            if not isinstance(down, nn.Identity):
+                h = down(h)
+                if every:
+                    skips.append(h)
+        h = self.mid_attn(self.mid_in(h, emb), cond)
+        if self.mid_out is not None:
+            h = self.mid_out(h, emb)
         for blocks, up in zip(self.up_blocks, self.upsamples):
             for block in blocks:
                 h = block(torch.cat([h, skips.pop()], dim=1), emb)
@@ -382,7 +503,9 @@ class ConditionalUNet(nn.Module):
 #   mean, then the mean square deviation); oneDNN's GroupNorm costs ~0.1 ms per call on these maps, mostly
 #   per-group overhead;
 # * the input and output 3x3 convs (4 latent channels in or out) as one dense matmul each, and the ResBlock skip
-#   projections accumulated into the output layer's matmul.
+#   projections accumulated into the output layer's matmul;
+# * the research layout's layers (RESEARCH_UNET): padded 3x3 convs on 2x2 and 1x1 maps, 3x3 stride-2 convs and
+#   nearest upsampling + 3x3 conv on maps of at most 4x4, as the dense matrices of those linear maps.
 #
 # Everything is exact in real arithmetic; in float32 the outputs match the module's forward to rounding.
 
@@ -464,6 +587,20 @@ class _Dense:
         bias = bias.repeat_interleave(s) if nchw_out else bias.repeat(s)
         return cls(dense.reshape(s * conv.in_channels, -1), bias, conv.out_channels)
 
+    @classmethod
+    def of_linear_map(cls, layer: nn.Module, in_channels: int, size: int) -> "_Dense":
+        """Any linear layer of ``(B, C, size, size)`` maps (here: a strided conv, nearest upsampling + conv) as one
+        dense matrix between (position, channel) orders, read off the layer's response to every one-hot map."""
+        p = next(layer.parameters())
+        n = in_channels * size * size
+        basis = torch.eye(n, dtype=p.dtype, device=p.device).view(n, in_channels, size, size)
+        zero = layer(basis.new_zeros(1, in_channels, size, size))  # the bias, (1, C', H', W')
+        response = layer(basis) - zero  # (n, C', H', W'), rows in NCHW input order
+        c_out = response.shape[1]
+        response = response.view(in_channels, size * size, c_out, -1)  # (Cin, Si, Cout, So)
+        weight_t = response.permute(1, 0, 3, 2).reshape(n, -1)  # rows (Si, Cin), columns (So, Cout)
+        return cls(weight_t.contiguous(), _sc_order(zero.flatten(), c_out), c_out)
+
     def __call__(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         b = x.shape[0]
         out = torch.addmm(self.bias if bias is None else bias, x.reshape(b, -1), self.weight_t)
@@ -485,7 +622,11 @@ class _Conv3x3:
 
 
 def _spatial(layer: nn.Module, in_channels: int, size: int) -> _Dense | _Conv3x3:
-    return _Dense.of(layer, in_channels) if isinstance(layer, MapLinear) else _Conv3x3(layer, size)
+    if isinstance(layer, MapLinear):
+        return _Dense.of(layer, in_channels)
+    if size <= 2:  # a padded conv on a 2x2 or 1x1 map is mostly padding: its dense matrix has fewer multiplies
+        return _Dense.of_conv(layer, size, nchw_in=False, nchw_out=False)
+    return _Conv3x3(layer, size)
 
 
 class _Resample:
@@ -510,11 +651,27 @@ class _Resample:
         return torch.addmm(self.bias, blocks, self.weight_t).view(b, n * n, self.out_channels)
 
 
+class _NCHWLayer:
+    """Any layer of NCHW maps on ``(B, S, C)`` activations, through a channels-last view."""
+
+    def __init__(self, layer: nn.Module, size: int) -> None:
+        self.layer, self.size = layer, size
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        b, s = x.shape[0], self.size
+        return _positions_first(self.layer(x.view(b, s, s, -1).permute(0, 3, 1, 2)))
+
+
 def _resampler(layer: nn.Module, in_channels: int, size: int, up: bool) -> Callable[[torch.Tensor], torch.Tensor]:
     if isinstance(layer, nn.Identity):
         return lambda x: x
     if isinstance(layer, MapLinear):
         return _Dense.of(layer, in_channels)
+    if isinstance(layer, NearestUpsample) or tuple(getattr(layer, "kernel_size", (2, 2))) != (2, 2):
+        # The research layout's resampling: dense on the small maps of a latent UNet, else the layer itself.
+        if size * (2 if up else 1) <= 4:
+            return _Dense.of_linear_map(layer, in_channels, size)
+        return _NCHWLayer(layer, size)
     return _Resample(layer, size, up)
 
 
@@ -661,15 +818,18 @@ class SamplingUNet:
             self.time_emb = time
             emb = F.silu(time) if self.cond_emb is None else None
             self.conv_in = self._input_layer(unet.conv_in, size)
-            self.down: list[tuple[list[_ResBlockStep], Callable[[torch.Tensor], torch.Tensor]]] = []
+            self.every_skip = unet.skips_after_downsampling
+            self.down: list[tuple[list[_ResBlockStep], Callable[[torch.Tensor], torch.Tensor] | None]] = []
             for blocks, down in zip(unet.down_blocks, unet.downsamples):
                 steps = [_ResBlockStep(block, block.in_layers[0].num_channels, size, emb) for block in blocks]
-                self.down.append((steps, _resampler(down, blocks[-1].emb_proj.out_features, size, up=False)))
-                size = size if isinstance(down, nn.Identity) else size // 2
+                last = isinstance(down, nn.Identity)
+                resampler = None if last else _resampler(down, blocks[-1].emb_proj.out_features, size, up=False)
+                self.down.append((steps, resampler))
+                size = size if last else size // 2
             ch = unet.mid_in.emb_proj.out_features
             self.mid_in = _ResBlockStep(unet.mid_in, ch, size, emb)
             self.mid_attn = _TransformerStep(unet.mid_attn, size * size, cond)
-            self.mid_out = _ResBlockStep(unet.mid_out, ch, size, emb)
+            self.mid_out = None if unet.mid_out is None else _ResBlockStep(unet.mid_out, ch, size, emb)
             self.up: list[tuple[list[_ResBlockStep], Callable[[torch.Tensor], torch.Tensor]]] = []
             for blocks, up in zip(unet.up_blocks, unet.upsamples):
                 steps = [_ResBlockStep(block, block.in_layers[0].num_channels, size, emb) for block in blocks]
@@ -712,13 +872,18 @@ class SamplingUNet:
             raise ValueError(f"timestep {timestep} is not one of the {len(self.steps)} this network was built for")
         emb = None if self.cond_emb is None else F.silu(self.time_emb[step] + self.cond_emb)
         h = self.conv_in(x)
-        skips = []
+        skips = [h] if self.every_skip else []
         for blocks, down in self.down:
             for block in blocks:
                 h = block(h, step, emb)
                 skips.append(h)
-            h = down(h)
-        h = self.mid_out(self.mid_attn(self.mid_in(h, step, emb)), step, emb)
+            if down is not None:
+                h = down(h)
+                if self.every_skip:
+                    skips.append(h)
+        h = self.mid_attn(self.mid_in(h, step, emb))
+        if self.mid_out is not None:
+            h = self.mid_out(h, step, emb)
         for blocks, up in self.up:
             for block in blocks:
                 h = block(torch.cat([h, skips.pop()], dim=2), step, emb)
@@ -785,9 +950,15 @@ class LatentDiffusion(nn.Module):
         target = self.schedule.training_target(latents, noise, t)
         return F.mse_loss(self.unet(noisy, t, cond), target)
 
-    def sampler(self, eta: float = 0.0) -> DDIMScheduler:
-        """A DDIM sampler over this model's training schedule."""
+    def sampler(self, eta: float = 0.0, kind: SamplerKind = "ddim") -> DDIMScheduler | DPMSolverScheduler:
+        """A sampler over this model's training schedule: DDIM (``eta`` its noise) or DPM-Solver++(2M)."""
         s = self.schedule
+        if kind == "dpm_solver":
+            if eta != 0.0:
+                raise ValueError(f"the DPM-Solver sampler is deterministic; eta={eta} applies to DDIM only")
+            return DPMSolverScheduler(s.num_train_steps, s.beta_schedule, s.beta_start, s.beta_end, s.prediction_type)
+        if kind != "ddim":
+            raise ValueError(f"unknown sampler {kind!r} (expected 'ddim' or 'dpm_solver')")
         return DDIMScheduler(s.num_train_steps, s.beta_schedule, s.beta_start, s.beta_end, s.prediction_type, eta)
 
     @torch.no_grad()
@@ -800,8 +971,9 @@ class LatentDiffusion(nn.Module):
         eta: float = 0.0,
         generator: torch.Generator | None = None,
         fast: bool = True,
+        sampler: SamplerKind = "ddim",
     ) -> torch.Tensor:
-        """Sample latents with DDIM, optionally with classifier-free guidance.
+        """Sample latents with DDIM or DPM-Solver++(2M), optionally with classifier-free guidance.
 
         With ``guidance_scale = s`` the network output is ``out(null) + s * (out(cond) - out(null))``: 1 is plain
         conditional sampling (one pass per step), larger values push samples towards the condition (two passes per
@@ -817,6 +989,8 @@ class LatentDiffusion(nn.Module):
             fast: Evaluate the network through a :class:`SamplingUNet` (the same function, with the per-run
                 constants precomputed); False calls the module's forward at every step. Ignored (False) while
                 dropout is active.
+            sampler: ``"ddim"`` (the paper's) or ``"dpm_solver"`` (DPM-Solver++(2M): as accurate in far fewer
+                steps; ``eta`` must be 0).
 
         Returns:
             ``(B, C, H, W)`` latents in the scaled units the model was trained on.
@@ -835,10 +1009,10 @@ class LatentDiffusion(nn.Module):
         device = self.conditioner.device
         if guidance_scale != 1.0:
             cond = Condition.cat([cond, self.conditioner.null(b, cond.tokens.shape[1])])
-        sampler = self.sampler(eta)
-        sampler.set_timesteps(num_steps)
+        scheduler = self.sampler(eta, sampler)
+        scheduler.set_timesteps(num_steps)
         if fast and not _dropout_active(self.unet):
-            net = SamplingUNet(self.unet, cond, sampler.timesteps.tolist())
+            net = SamplingUNet(self.unet, cond, scheduler.timesteps.tolist())
 
             def model(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                 return net(x, int(t[0]))
@@ -856,7 +1030,7 @@ class LatentDiffusion(nn.Module):
 
         noise = _randn(torch.empty(b, *latent_shape, device=device), generator)
         with torch.inference_mode():  # a little less bookkeeping per op than no_grad
-            latents = sample_loop(sampler, denoise, noise, num_steps, generator)
+            latents = sample_loop(scheduler, denoise, noise, num_steps, generator)
         return latents.clone()  # a normal tensor: callers may modify it in place or use it in autograd
 
 

@@ -10,11 +10,11 @@ import numpy as np
 import torch
 
 from lightning_pdiff.archive.spec import PolicySpec
-from lightning_pdiff.data.datamodules import ArchiveDataModule
+from lightning_pdiff.data.datamodules import ArchiveDataModule, record_archive
 from lightning_pdiff.models.compression import count_parameters
 from lightning_pdiff.models.optim import LRSchedule, scheduled
 from lightning_pdiff.models.vae.loss import VAELoss, VAELossTerms
-from lightning_pdiff.models.vae.torch_model import PolicyVAE
+from lightning_pdiff.models.vae.torch_model import DecoderType, EncoderType, PolicyVAE
 
 #: A DataModule batch: ``params (B, P)``, ``obs_mean``/``obs_var (B, obs)`` and other keys the VAE ignores.
 Batch = Mapping[str, Any]
@@ -56,6 +56,8 @@ class VAEModule(L.LightningModule):
         encoder_channels: Conv channels of the per-matrix encoders.
         normalize: Per-parameter z-scoring of the archive (paper: on for humanoid and ant, off for walker2d and
             halfcheetah).
+        encoder_type: ``"patch"`` (ours) or ``"research"`` (the research code's encoder; ``conf/paper/``).
+        decoder_type: ``"tiled"`` (ours) or ``"research"`` (the research code's decoder; ``conf/paper/``).
         kl_coef: KL weight (paper: 1e-6).
         functional_weight: Weight of the action-error term (0: logged only).
         functional_states: States drawn per policy for the action error.
@@ -81,6 +83,8 @@ class VAEModule(L.LightningModule):
         encoder_hidden: int = 64,
         encoder_channels: int = 32,
         normalize: bool = True,
+        encoder_type: EncoderType = "patch",
+        decoder_type: DecoderType = "tiled",
         kl_coef: float = 1e-6,
         functional_weight: float = 0.0,
         functional_states: int = 32,
@@ -102,6 +106,8 @@ class VAEModule(L.LightningModule):
             encoder_hidden=encoder_hidden,
             encoder_channels=encoder_channels,
             normalize=normalize,
+            encoder_type=encoder_type,
+            decoder_type=decoder_type,
         )
         self.loss_fn = VAELoss(self._spec, kl_coef, functional_weight, functional_states)
         self.lr = lr
@@ -125,6 +131,19 @@ class VAEModule(L.LightningModule):
     @property
     def latent_shape(self) -> tuple[int, ...]:
         return self.vae.latent_shape
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse NaN/Inf weights or optimizer states wherever a checkpoint is loaded (``--ckpt_path`` resume,
+        ``load_from_checkpoint``): training on would spread them to every weight."""
+        from lightning_pdiff.models.loading import check_checkpoint_finite, restoring_from
+
+        check_checkpoint_finite(restoring_from(self), checkpoint)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Record the training archive's path as given and its absolute path (see
+        :attr:`~lightning_pdiff.data.ArchiveDataModule.archive_record`)."""
+        record_archive(self, checkpoint)
 
     # ------------------------------------------------------------------ normalisation statistics
     def setup(self, stage: str) -> None:
