@@ -15,7 +15,9 @@ Under DDP the rollouts are shared out: the ``2m`` policies are cut into fixed-si
 out by rank ``j % world_size`` on its own device, and the results are summed across ranks (every other rank
 contributes zeros, so the sum is exact). Each policy sits at the same position of the same slice whatever the
 number of processes, so the logged values equal a single-process run bit for bit. Every rank takes part in the
-one collective, so none waits forever. The evaluator is built and compiled once, at the first evaluation.
+one collective, so none waits forever. The evaluator is built and compiled once, at the first evaluation. On a
+GPU, JAX runs on the GPU of the rank's module and, when this callback is the first to start JAX in the process,
+sees only that GPU (no context on the other ranks' GPUs).
 """
 
 from __future__ import annotations
@@ -160,8 +162,9 @@ class RolloutEvaluation(L.Callback):
         n_slices = math.ceil(2 * m / self.slice_size)
         mine = [j for j in range(n_slices) if j % world == rank]
         if mine:
+            _pin_jax_to(pl_module.device)  # before the evaluator starts JAX
             evaluator = self._get_evaluator()
-            with _jax_device_for(trainer.local_rank):
+            with _jax_device_for(pl_module.device, trainer.local_rank):
                 for j in mine:
                     s = slice(j * self.slice_size, min((j + 1) * self.slice_size, 2 * m))
                     res = evaluator.evaluate(params[s].contiguous(), obs_mean[s].contiguous(), obs_var[s].contiguous(),
@@ -216,14 +219,44 @@ class RolloutEvaluation(L.Callback):
                 experiment.add_figure("rollout/generated_heatmap", fig, step)
 
 
-class _jax_device_for:
-    """Run JAX on this process's accelerator under DDP (GPU ``local_rank``), or leave the default on CPU."""
+def _pin_jax_to(device: torch.device) -> None:
+    """Let JAX see only the module's GPU, if JAX has not started its backends yet.
 
-    def __init__(self, local_rank: int) -> None:
+    JAX opens every visible GPU when it starts (a CUDA context and an allocator on each), so under DDP on one node
+    with ``W`` GPUs each of the ``W`` processes would hold ``W`` contexts, on GPUs the other ranks train on.
+    ``jax_cuda_visible_devices`` (what ``jax.distributed`` uses for the same purpose) restricts this process's
+    JAX to the GPU torch trains on. Left alone: a module off CUDA, a user's own ``jax_cuda_visible_devices``, or a
+    process whose JAX already started (then :class:`_jax_device_for` picks the matching device).
+    """
+    if device.type != "cuda" or device.index is None:
+        return
+    import jax
+
+    try:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized() or jax.config.read("jax_cuda_visible_devices") != "all":
+            return
+    except (ImportError, AttributeError, KeyError):  # an API moved: better all GPUs than a wrong one
+        return
+    jax.config.update("jax_cuda_visible_devices", str(device.index))
+
+
+class _jax_device_for:
+    """Run JAX on the accelerator of this process's module: the GPU torch uses (same CUDA ordinal), the only one
+    JAX sees after :func:`_pin_jax_to`, else the ``local_rank``-th; on CPU JAX keeps its default device."""
+
+    def __init__(self, device: torch.device, local_rank: int) -> None:
         import jax
 
         devices = [d for d in jax.devices() if d.platform != "cpu"]
-        self._ctx = jax.default_device(devices[local_rank % len(devices)]) if devices else None
+        chosen = None
+        if len(devices) == 1:
+            chosen = devices[0]
+        elif devices:
+            same = [d for d in devices if device.type == "cuda" and getattr(d, "local_hardware_id", None) == device.index]
+            chosen = same[0] if same else devices[local_rank % len(devices)]
+        self._ctx = jax.default_device(chosen) if chosen is not None else None
 
     def __enter__(self) -> None:
         if self._ctx is not None:

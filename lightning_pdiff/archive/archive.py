@@ -335,6 +335,7 @@ class Archive:
 def _rows_finite(a: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """Row-wise ``isfinite(...).all()`` read in chunks so a memory-mapped array is never loaded whole."""
     out = np.empty(len(a), dtype=bool)
-    for s in range(0, len(a), chunk):
-        out[s : s + chunk] = np.isfinite(a[s : s + chunk]).all(1)
+    rows = max(1, min(chunk, (16 << 20) // max(a.shape[1] * a.itemsize, 1)))  # 16 MB temporaries at most
+    for s in range(0, len(a), rows):
+        out[s : s + rows] = np.isfinite(a[s : s + rows]).all(1)
     return out

@@ -39,15 +39,20 @@ class ParamStats:
     std: torch.Tensor
 
     @classmethod
-    def compute(cls, params: np.ndarray, indices: np.ndarray, chunk: int = 2048) -> "ParamStats":
-        """Mean and std over ``params[indices]`` in float64, read in sorted chunks (memory-map friendly)."""
+    def compute(cls, params: np.ndarray, indices: np.ndarray, chunk: int = 2048,
+                chunk_bytes: int = 64 << 20) -> "ParamStats":
+        """Mean and std over ``params[indices]`` in float64, read in sorted chunks (memory-map friendly) of at
+        most ``chunk`` rows and ``chunk_bytes`` bytes as float64, squared in place: the memory it needs does not
+        grow with the archive (2,048 humanoid rows were 785 MB, twice over with their squares)."""
         idx = np.sort(np.asarray(indices))
         total = np.zeros(params.shape[1], np.float64)
         total_sq = np.zeros(params.shape[1], np.float64)
-        for s in range(0, len(idx), chunk):
-            block = np.asarray(params[idx[s : s + chunk]], dtype=np.float64)
+        rows = max(1, min(chunk, chunk_bytes // (8 * max(params.shape[1], 1))))
+        for s in range(0, len(idx), rows):
+            block = np.asarray(params[idx[s : s + rows]], dtype=np.float64)
             total += block.sum(0)
-            total_sq += (block**2).sum(0)
+            np.square(block, out=block)
+            total_sq += block.sum(0)
         n = max(len(idx), 1)
         mean = total / n
         std = np.sqrt(np.maximum(total_sq / n - mean**2, 0.0))
