@@ -23,7 +23,8 @@ thread, and with ``--checkpoint LDM.ckpt`` (a trained measure model) the latent 
 archive (:mod:`lightning_pdiff.evaluation.latents`). The second-to-last line is
 ``train_step_s=<median measure-conditioned step> ddim_50x100_s=<unguided sampling time>`` of the default UNet,
 with the replica's ``replica_train_step_s=... replica_ddim_50x100_s=...``; the last,
-``default_sampler_50_s=<time>``: 50 latents with the model's default sampler and steps.
+``default_sampler_50_s=<time>``: 50 latents with the default sampler and steps (the checkpoint's, else those of
+``conf/walker2d/ldm_cpu_fourier.yaml``, the measured recipe).
 
     python benchmarks/ldm.py --steps 30 --repeats 3 [--threads 0] [--checkpoint runs/.../last.ckpt]
 """
@@ -234,6 +235,17 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
 SAMPLER_ROWS = [(kind, n) for kind in ("ddim", "dpm_solver") for n in (100, 50, 20, 10, 5)]
 
 
+#: The measured recipe's LDM config, whose sampler and steps are the default the table reports without a model.
+RECIPE_CONFIG = Path(__file__).resolve().parents[1] / "conf" / "walker2d" / "ldm_cpu_fourier.yaml"
+
+
+def _recipe_sampler() -> tuple[str, int]:
+    from omegaconf import OmegaConf
+
+    args = OmegaConf.load(RECIPE_CONFIG).model.init_args
+    return str(args.get("sampler", "ddim")), int(args.get("num_sampling_steps", 100))
+
+
 def sampler_table(ns: argparse.Namespace, untrained: LatentDiffusionModule) -> float:
     """Time for 50 latents (one thread, median of ``--repeats``) and, with ``--checkpoint``, latent recall over
     the model's training archive, for DDIM and DPM-Solver++(2M) at 100, 50, 20, 10 and 5 steps. Without a
@@ -267,11 +279,14 @@ def sampler_table(ns: argparse.Namespace, untrained: LatentDiffusionModule) -> f
                 rec = latent_recall(model, archive, num_steps=n, sampler=kind)
                 row += f" {rec['recall']:7.3f} {rec['median_relative_error']:14.3f}"
             print(row)
-        default = (str(model.hparams.get("sampler", "ddim")), int(model.hparams.num_sampling_steps))
+        if ns.checkpoint:
+            default = (str(model.hparams.get("sampler", "ddim")), int(model.hparams.num_sampling_steps))
+        else:  # the measured recipe's sampler (the untrained module's own default is the paper's DDIM/100)
+            default = _recipe_sampler()
         if default not in times:
             times[default] = _timed_wall_cpu(lambda: model.sample_latents(
                 measures=measures, num_steps=default[1], sampler=default[0], seed=0), ns.repeats)[0]
-        print(f"the model's default sampler: {default[0]}, {default[1]} steps")
+        print(f"default sampler: {default[0]}, {default[1]} steps")
         return times[default]
     finally:
         torch.set_num_threads(threads)
