@@ -48,6 +48,15 @@ def _one_torch_thread():
     torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _private_rollout_cache(tmp_path_factory):
+    """The commands' rollout cache lives in the test session's temporary folder, never in the user's."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("PDIFF_CACHE_DIR", str(tmp_path_factory.mktemp("rollout_cache")))
+    yield
+    mp.undo()
+
+
 # ------------------------------------------------------------------------------------ tiny trained models
 #: The rollout every evaluation-command test compiles (or loads from the persistent JAX cache): the same
 #: walker2d shape as tests/conf/vae_tiny.yaml, chunks of 4 policies, 2 episodes of 50 steps.

@@ -176,3 +176,33 @@ def test_load_model_refuses_unsafe_foreign_and_diverged_checkpoints(tiny_models,
     loaded = load_model(tiny_models["ldm"])
     assert loaded.kind == "ldm" and loaded.conditioning == "measures"
     assert loaded.archive_path == str(tiny_models["archive"]) and not loaded.model.training
+
+
+def test_the_rollout_cache_skips_the_archives_own_passes_and_changes_nothing(tiny_models, tmp_path, monkeypatch):
+    from lightning_pdiff.evaluation import fidelity
+    from lightning_pdiff.evaluation.rollout_cache import RolloutCache
+
+    archive = load_archive(tiny_models["archive"])
+    calls = []
+    real = fidelity.evaluate_policies
+    monkeypatch.setattr(fidelity, "evaluate_policies", lambda *a, **k: calls.append(a[-1]) or real(*a, **k))
+    cache = RolloutCache(tmp_path / "cache")
+    first, _ = reconstruction_report(Identity(), archive, (0, 1), SETTINGS, show_progress=False, cache=cache)
+    assert len(calls) == 6 and len(list((tmp_path / "cache").glob("*.npz"))) == 4  # originals + noise, 2 seeds
+    calls.clear()
+    second, _ = reconstruction_report(Identity(), archive, (0, 1), SETTINGS, show_progress=False, cache=cache)
+    assert calls == [0, 1]  # only the model's policies were rolled out
+    assert second["per_seed"] == first["per_seed"]
+    # A damaged entry is a miss (rolled out again and rewritten), never an error or a wrong result.
+    for f in (tmp_path / "cache").glob("*.npz"):
+        f.write_bytes(b"not an npz")
+    calls.clear()
+    third, _ = reconstruction_report(Identity(), archive, (0,), SETTINGS, show_progress=False, cache=cache)
+    assert len(calls) == 3 and third["per_seed"][0] == first["per_seed"][0]
+    # Other policies (a changed archive) are other keys.
+    other = load_archive(tiny_models["archive"])
+    other.params = np.array(other.params)
+    other.params[0] += 0.5
+    calls.clear()
+    reconstruction_report(Identity(), other, (0,), SETTINGS, show_progress=False, cache=cache)
+    assert len(calls) == 3

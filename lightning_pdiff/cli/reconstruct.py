@@ -36,6 +36,11 @@ def _add_rollout_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")
     p.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard events")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--rollout-cache", type=Path, metavar="DIR",
+                   help="where the archive's own rollouts (originals, noise floor) are cached between runs "
+                   "(default $PDIFF_CACHE_DIR, else ~/.cache/lightning_pdiff/rollouts)")
+    p.add_argument("--no-rollout-cache", action="store_true",
+                   help="roll the archive's own policies out again instead of reading the cache")
 
 
 def add_sampling_options(p: argparse.ArgumentParser) -> None:
@@ -161,6 +166,12 @@ def _settings(args: argparse.Namespace) -> Any:
     return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size)
 
 
+def _cache(args: argparse.Namespace) -> Any:
+    from lightning_pdiff.evaluation.rollout_cache import RolloutCache, default_cache_dir
+
+    return None if args.no_rollout_cache else RolloutCache(args.rollout_cache or default_cache_dir())
+
+
 def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
     keys = ("qd_ratio", "coverage_ratio", "reward_ratio", "mean_error_in_measure", "measure_js_divergence",
             "noise_floor_qd_ratio", "noise_floor_coverage_ratio", "compression_ratio")
@@ -221,7 +232,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "num_steps": args.num_steps if loaded.kind == "ldm" else None,
         **model_compression(loaded, archive),
     }
-    report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet)
+    report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
     write_outputs(args.out, report, results, name, not args.no_tensorboard)
     _print_summary(args.out, report)
     return 0
@@ -247,7 +258,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
         "model_parameters": stored,
         "archive_parameters": len(archive) * archive.spec.num_params,
     }
-    report, results = reconstruction_report(pca, archive, args.seeds, settings, extra, not args.quiet)
+    report, results = reconstruction_report(pca, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
     write_outputs(args.out, report, results, f"PCA-{args.components}", not args.no_tensorboard)
     _print_summary(args.out, report)
     return 0

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from lightning_pdiff.archive import Archive
 from lightning_pdiff.data.datamodules import elite_batch
 from lightning_pdiff.evaluation.metrics import measure_js_divergence, mean_error_in_measure, reward_ratio
+from lightning_pdiff.evaluation.rollout_cache import RolloutCache, rollout_key
 from lightning_pdiff.evaluation.reconstruction import (
     ReconstructionResult,
     compare_reconstructions,
@@ -117,6 +118,26 @@ def evaluate_policies(
     return Rollouts(obj, np.asarray(res.episode_lengths, np.float64).mean(1), meas, bad)
 
 
+def archive_policies(archive: Archive) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The archive's own policies ``(params, obs_mean, obs_var)``, in archive order."""
+    batch = elite_batch(archive, np.arange(len(archive)))
+    return batch["params"], batch["obs_mean"], batch["obs_var"]
+
+
+def cached_rollouts(
+    cache: RolloutCache, evaluator: Any, policies: tuple[torch.Tensor, torch.Tensor, torch.Tensor], seed: int
+) -> Rollouts:
+    """:func:`evaluate_policies`, read from ``cache`` when it holds this exact rollout, and stored there if not."""
+    key = rollout_key(evaluator, policies, seed)
+    hit = cache.get(key)
+    fields = [f.name for f in dataclasses.fields(Rollouts)]
+    if hit is not None and all(name in hit for name in fields):
+        return Rollouts(**{name: hit[name] for name in fields})
+    out = evaluate_policies(evaluator, *policies, seed)
+    cache.put(key, dataclasses.asdict(out))
+    return out
+
+
 def source_policies(
     source: ReconstructionSource, archive: Archive, seed: int, batch_size: int = 512
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -175,26 +196,30 @@ def _seed_metrics(
 
 def evaluate_seed(
     source: ReconstructionSource, archive: Archive, evaluator: Any, seed: int, settings: RolloutSettings,
-    bar: tqdm | None = None,
+    bar: tqdm | None = None, cache: RolloutCache | None = None,
 ) -> SeedResult:
     """Steps 1-4 of the module docstring for one seed (the same seed drives the source's sampling).
 
-    ``bar`` advances by one after each of the three rollout passes.
+    ``bar`` advances by one after each of the three rollout passes. With a ``cache``, the two passes of the
+    archive's own policies (originals and noise floor) are read from it when present and stored otherwise.
     """
-    batch = elite_batch(archive, np.arange(len(archive)))
+    originals = archive_policies(archive)
 
-    def rollout(what: str, policies: tuple[torch.Tensor, torch.Tensor, torch.Tensor], keys_seed: int) -> Rollouts:
+    def rollout(what: str, policies: tuple[torch.Tensor, torch.Tensor, torch.Tensor], keys_seed: int,
+                cached: bool = False) -> Rollouts:
         if bar is not None:
             bar.set_postfix_str(f"seed {seed}: {what}")
-        out = evaluate_policies(evaluator, *policies, keys_seed)
+        if cached and cache is not None:
+            out = cached_rollouts(cache, evaluator, policies, keys_seed)
+        else:
+            out = evaluate_policies(evaluator, *policies, keys_seed)
         if bar is not None:
             bar.update(1)
         return out
 
-    originals = (batch["params"], batch["obs_mean"], batch["obs_var"])
-    orig = rollout("originals", originals, seed)
+    orig = rollout("originals", originals, seed, cached=True)
     gen = rollout("model policies", source_policies(source, archive, seed, settings.generate_batch), seed)
-    noisy = rollout("noise floor", originals, seed + NOISE_FLOOR_SEED_OFFSET)
+    noisy = rollout("noise floor", originals, seed + NOISE_FLOOR_SEED_OFFSET, cached=True)
     o, g, n = _reconstruct(archive, orig), _reconstruct(archive, gen), _reconstruct(archive, noisy)
     return SeedResult(seed, o, g, n, _seed_metrics(o, g, n, orig, gen, noisy))
 
@@ -202,9 +227,9 @@ def evaluate_seed(
 def reconstruction_report(
     source: ReconstructionSource, archive: Archive, seeds: Sequence[int] = (0,),
     settings: RolloutSettings = RolloutSettings(), extra: Mapping[str, Any] | None = None,
-    show_progress: bool = True,
+    show_progress: bool = True, cache: RolloutCache | None = None,
 ) -> tuple[dict[str, Any], list[SeedResult]]:
-    """Evaluate ``source`` on ``archive`` over ``seeds``.
+    """Evaluate ``source`` on ``archive`` over ``seeds`` (``cache``: see :func:`evaluate_seed`).
 
     Returns:
         ``(report, results)``: ``report`` holds every metric's mean over seeds under its own name, its standard
@@ -217,7 +242,7 @@ def reconstruction_report(
     results = []
     with tqdm(total=3 * len(seeds), desc="reconstruct", disable=not show_progress, unit="pass") as bar:
         for seed in seeds:
-            results.append(evaluate_seed(source, archive, evaluator, int(seed), settings, bar))
+            results.append(evaluate_seed(source, archive, evaluator, int(seed), settings, bar, cache))
     report = summarise(results)
     report.update({
         "num_elites": len(archive),
