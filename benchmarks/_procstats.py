@@ -96,7 +96,7 @@ class PeakMemory:
         while not self._stop.wait(self.interval):
             self._sample()
 
-    def __enter__(self) -> "PeakMemory":
+    def __enter__(self) -> PeakMemory:
         self._sample()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -122,7 +122,7 @@ class Phase:
         self.wall_s = self.cpu_s = 0.0
         self.read = 0
 
-    def __enter__(self) -> "Phase":
+    def __enter__(self) -> Phase:
         self._mem.__enter__()
         self._r0 = read_bytes()
         self._c0 = time.process_time()

@@ -58,8 +58,8 @@ def main(args: Sequence[str] | None = None) -> float:
         a, c = full.evaluate(params, mean, var, seed=0), early.evaluate(params, mean, var, seed=0)
         np.testing.assert_array_equal(a.episode_lengths, c.episode_lengths)
         np.testing.assert_allclose(a.episode_returns, c.episode_returns, rtol=1e-6)
-        times = _timed_pair(lambda: full.evaluate(params, mean, var, seed=0),
-                            lambda: early.evaluate(params, mean, var, seed=0), ns.repeats)
+        times = _timed_pair(lambda p=params, m=mean, v=var: full.evaluate(p, m, v, seed=0),
+                            lambda p=params, m=mean, v=var: early.evaluate(p, m, v, seed=0), ns.repeats)
         fs, es = statistics.median(times["a_wall"]), statistics.median(times["b_wall"])
         speedups.append(fs / es)
         print(f"{name:34s} longest episode {a.episode_lengths.max():4d} steps, mean {a.episode_lengths.mean():6.1f}: "

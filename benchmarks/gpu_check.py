@@ -156,7 +156,6 @@ def part_env(res: PartResult, ns: argparse.Namespace) -> None:
         res["gpu"] = {"name": p.name, "count": torch.cuda.device_count(), "memory_mb": p.total_memory / 2**20,
                       "capability": f"{p.major}.{p.minor}"}
     res["XLA_PYTHON_CLIENT_PREALLOCATE"] = os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE")
-    import jax
     import jax.numpy as jnp
 
     jnp.ones(8).block_until_ready()  # start JAX's backend
@@ -224,11 +223,11 @@ def part_train(res: PartResult, ns: argparse.Namespace) -> None:
 
     warnings.filterwarnings("ignore", message=".*(does not have many workers|val_dataloader|validation_step).*")
     import lightning as L
+    from scale import build_archives
 
     from lightning_pdiff.data import LatentDataModule, PolicyDataModule
     from lightning_pdiff.models.ldm import LatentDiffusionModule
     from lightning_pdiff.models.vae import VAEModule
-    from scale import build_archives
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     smoke = ns.smoke or device.type != "cuda"
@@ -286,7 +285,7 @@ def part_train(res: PartResult, ns: argparse.Namespace) -> None:
     step_s = _median_time(lambda: vae_step(largest), device, repeats=3)
     big = {"largest_batch": largest, "hit_search_cap": hit_cap, "step_s": step_s, "policies_per_s": largest / step_s,
            **_cuda_memory()}
-    del opt
+    opt = None  # frees the optimiser state (the closures above are not called again)
     empty()
     b = min(largest, n_train)
     dm_big = PolicyDataModule(path, batch_size=b, val_fraction=0.1, num_workers=workers)
@@ -294,7 +293,7 @@ def part_train(res: PartResult, ns: argparse.Namespace) -> None:
     trainer.fit(vae, dm_big)
     big.update({"epoch_batch": b, "epoch_s": timer.seconds[0], "epoch_batches": timer.batches})
     res["vae_largest"] = big
-    del vae, trainer, dm, dm_big
+    vae = trainer = dm = dm_big = None  # frees them (the closures above are not called again)
     empty()
 
     # ---- LDM
@@ -333,7 +332,7 @@ def part_train(res: PartResult, ns: argparse.Namespace) -> None:
     step_s = _median_time(lambda: ldm_step(largest), device, repeats=3)
     big = {"largest_batch": largest, "hit_search_cap": hit_cap, "step_s": step_s, "latents_per_s": largest / step_s,
            **_cuda_memory()}
-    del opt
+    opt = None  # frees the optimiser state (the closures above are not called again)
     empty()
     b = min(largest, n_train)
     ldm_dm_big = LatentDataModule(path, batch_size=b, val_fraction=0.1, num_workers=workers)

@@ -273,7 +273,8 @@ def sampler_table(ns: argparse.Namespace, untrained: LatentDiffusionModule) -> f
         times = {}
         for kind, n in SAMPLER_ROWS:
             times[(kind, n)] = _timed_wall_cpu(
-                lambda: model.sample_latents(measures=measures, num_steps=n, sampler=kind, seed=0), ns.repeats)[0]
+                lambda n=n, kind=kind: model.sample_latents(measures=measures, num_steps=n, sampler=kind, seed=0),
+                ns.repeats)[0]
             row = f"{kind:11s} {n:5d} {times[(kind, n)]:12.4f}"
             if archive is not None:
                 rec = latent_recall(model, archive, num_steps=n, sampler=kind)

@@ -57,6 +57,7 @@ def main(args: Sequence[str] | None = None) -> float:
     import jax.numpy as jnp
     import numpy as np
     import torch
+
     from lightning_pdiff.envs import import_brax_envs
 
     brax_envs = import_brax_envs()

@@ -236,7 +236,9 @@ def _fmt_row(n: int, r: dict[str, Any]) -> str:
         return f"{r[key]['wall_s']:.1f} ({1000 * r[key]['wall_s'] / r['train_elites']:.2f})"
 
     roll = f"{r['rollout']['wall_s']:.2f}" if "rollout" in r else "-"
-    lat = f"{r['ldm_latents']['wall_s']:.1f} ({1000 * r['ldm_latents']['wall_s'] / r['elites']:.2f})" if "ldm_latents" in r else "-"
+    lat = "-"
+    if "ldm_latents" in r:
+        lat = f"{r['ldm_latents']['wall_s']:.1f} ({1000 * r['ldm_latents']['wall_s'] / r['elites']:.2f})"
     epoch_reads = "/".join(f"{r[k]['read_mb']:.0f}" for k in EPOCH_KEYS if k in r)
     return (
         f"| {n:,} | {r['file_mb']:,.0f} | {per_k('vae16_epoch')} | {per_k('vae32_epoch')} | {lat} | "

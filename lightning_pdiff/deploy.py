@@ -76,7 +76,7 @@ class DeployedPolicy(torch.nn.Module):
         obs_mean: torch.Tensor,
         obs_var: torch.Tensor,
         metadata: Mapping[str, Any] | None = None,
-    ) -> "DeployedPolicy":
+    ) -> DeployedPolicy:
         """Build the module from a flat PPGA-layout vector ``(num_params,)`` and its normaliser ``(obs_dim,)``."""
         policy = cls(spec, metadata)
         policy.load_state_dict(_policy_tensors(spec, params, obs_mean, obs_var))

@@ -14,7 +14,6 @@ from lightning_pdiff.archive import (
     GridSpec,
     UntrustedPickleError,
     load_archive,
-    load_archive_native,
     save_archive,
 )
 from lightning_pdiff.testing.fixtures import make_archive, ppga_dataframe, pyribs_grid_archive

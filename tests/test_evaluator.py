@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from lightning_pdiff.archive.spec import PolicySpec, normalize_obs
-from lightning_pdiff.evaluation.evaluator import EvalResult, Evaluator, to_jax, choose_chunk, reset_keys
+from lightning_pdiff.evaluation.evaluator import EvalResult, Evaluator, choose_chunk, reset_keys, to_jax
 
 ENV, B, E, T = "walker2d", 4, 2, 100
 
@@ -228,7 +228,7 @@ def test_chunk_follows_the_memory_budget() -> None:
     assert choose_chunk(64, 50, 3000, 20_000, memory_budget_mb=0.001) == 1
 
 
-def test_cache_and_gpu_memory_settings(tmp_path: "os.PathLike[str]") -> None:
+def test_cache_and_gpu_memory_settings(tmp_path: os.PathLike[str]) -> None:
     """In a fresh process: the GPU preallocation default, PDIFF_JAX_CACHE=0 and a chosen cache folder."""
     code = (
         "import os, jax\n"

@@ -6,11 +6,11 @@ pyproject range, would only show up on a fresh machine. These tests catch both h
 
 from __future__ import annotations
 
-import tomllib
 from importlib import metadata
 from pathlib import Path
 
 import pytest
+import tomllib
 from packaging.markers import default_environment
 from packaging.requirements import Requirement
 from packaging.version import Version

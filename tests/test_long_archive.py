@@ -36,9 +36,10 @@ def test_long_archive_elites_replay_with_their_stored_seeds(long_archive):
     """64 elites (the generator's compiled batch) across the archive: equal to the stored objectives and
     measures on the platform that made it, within the measured cross-platform tolerance elsewhere, and alive
     at step 1000."""
+    from test_shipped_archive import _assert_replays
+
     from lightning_pdiff.evaluation.evaluator import Evaluator
     from lightning_pdiff.platform import same_platform
-    from test_shipped_archive import _assert_replays
 
     a = long_archive
     cfg = a.metadata["generator_config"]

@@ -24,3 +24,16 @@ def test_jax_does_not_preallocate_the_gpu_whatever_is_imported_first(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True,
                          env={k: v for k, v in __import__("os").environ.items() if k != "XLA_PYTHON_CLIENT_PREALLOCATE"})
     assert out.stdout.strip().splitlines()[-1] == "false"
+
+
+def test_the_tree_is_lint_clean():
+    """ruff (pyflakes, pycodestyle, import order, pyupgrade, bugbear; pyproject [tool.ruff]) finds nothing."""
+    import shutil
+    from pathlib import Path
+
+    ruff = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
+    if ruff is None:
+        raise AssertionError("ruff is not installed: `bash scripts/setup.sh` installs it (requirements.lock)")
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([ruff, "check", "--no-cache", str(root)], capture_output=True, text=True, cwd=root)
+    assert done.returncode == 0, done.stdout + done.stderr

@@ -57,7 +57,7 @@ class GridSpec:
             raise ValueError(f"invalid grid: dims {self.dims}, bounds {self.lower}..{self.upper}")
 
     @classmethod
-    def unit(cls, dims: Sequence[int]) -> "GridSpec":
+    def unit(cls, dims: Sequence[int]) -> GridSpec:
         """A grid with bounds [0, 1] in every dimension."""
         return cls(tuple(dims), (0.0,) * len(dims), (1.0,) * len(dims))
 
@@ -87,7 +87,7 @@ class GridSpec:
         return {"dims": list(self.dims), "lower": list(self.lower), "upper": list(self.upper)}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "GridSpec":
+    def from_dict(cls, d: dict[str, Any]) -> GridSpec:
         return cls(tuple(d["dims"]), tuple(d["lower"]), tuple(d["upper"]))
 
 
@@ -107,7 +107,7 @@ class EnvInfo:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "EnvInfo":
+    def from_dict(cls, d: dict[str, Any]) -> EnvInfo:
         return cls(str(d["name"]), str(d.get("backend", "spring")), int(d.get("episode_length", 1000)))
 
 
@@ -221,7 +221,7 @@ class Archive:
         return float(np.sum(obj + offset * np.asarray(self.traj_lengths, dtype=np.float64)))
 
     # ------------------------------------------------------------ selection
-    def select(self, indices: Sequence[int] | np.ndarray) -> "Archive":
+    def select(self, indices: Sequence[int] | np.ndarray) -> Archive:
         """A new archive holding the elites at ``indices`` (copied into memory)."""
         idx = np.asarray(indices, dtype=np.int64)
         if idx.ndim != 1:
@@ -248,7 +248,7 @@ class Archive:
         )
 
     # ------------------------------------------------------------ checking
-    def validate(self, nonfinite: Literal["raise", "drop"] = "raise", bounds_tol: float = 1e-6) -> "Archive":
+    def validate(self, nonfinite: Literal["raise", "drop"] = "raise", bounds_tol: float = 1e-6) -> Archive:
         """Check values; return the archive (or a copy without bad elites when ``nonfinite="drop"``).
 
         Raises:

@@ -184,7 +184,7 @@ class PolicySpec:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PolicySpec":
+    def from_dict(cls, d: dict[str, Any]) -> PolicySpec:
         return cls(
             obs_dim=int(d["obs_dim"]),
             action_dim=int(d["action_dim"]),
@@ -201,7 +201,7 @@ class PolicySpec:
         hidden_sizes: tuple[int, ...] = (128, 128),
         has_logstd: bool = True,
         activation: Activation = "tanh",
-    ) -> "PolicySpec":
+    ) -> PolicySpec:
         """The spec whose flat length is ``num_params`` given the obs size and hidden widths.
 
         Raises:

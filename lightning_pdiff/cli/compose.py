@@ -146,9 +146,9 @@ def _report(args: argparse.Namespace, loaded: LoadedModel, archive_path: str, en
 
 def cmd_compose(args: argparse.Namespace) -> int:
     """Run the composition protocol and write the report and the plot."""
-    from lightning_pdiff.models.loading import load_generator
     from lightning_pdiff.evaluation.compose import CompositionEvaluator, measures_over_time_figure, run_composition
     from lightning_pdiff.evaluation.plots import save_figure
+    from lightning_pdiff.models.loading import load_generator
 
     _check_settings(args)
     out = Path(args.out)

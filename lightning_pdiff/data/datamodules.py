@@ -40,7 +40,7 @@ class ParamStats:
 
     @classmethod
     def compute(cls, params: np.ndarray, indices: np.ndarray, chunk: int = 2048,
-                chunk_bytes: int = 64 << 20) -> "ParamStats":
+                chunk_bytes: int = 64 << 20) -> ParamStats:
         """Mean and std over ``params[indices]`` in float64, read in sorted chunks (memory-map friendly) of at
         most ``chunk`` rows and ``chunk_bytes`` bytes as float64, squared in place: the memory it needs does not
         grow with the archive (2,048 humanoid rows were 785 MB, twice over with their squares)."""

@@ -3,9 +3,9 @@
 from lightning_pdiff.diffusion.schedulers import (
     BetaSchedule,
     DDIMScheduler,
-    DPMSolverScheduler,
     DDPMScheduler,
     Denoiser,
+    DPMSolverScheduler,
     NoiseSchedule,
     PredictionType,
     Sampler,

@@ -21,13 +21,11 @@ the memory budget, so the same settings always give the same numbers.
 
 from __future__ import annotations
 
-import os
-
 # XLA_PYTHON_CLIENT_PREALLOCATE=false (torch and JAX sharing a GPU) is set once, in lightning_pdiff/__init__.py,
 # which runs before this module and before any other that imports JAX.
-
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
+import os
 import threading  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -59,7 +57,7 @@ EARLY_STOP_BLOCK = 50
 _cache_lock = threading.Lock()
 _cache_configured = False
 _ENVS: dict[tuple[str, str, bool], LocomotionEnv] = {}
-_COMPILED: dict["_RolloutKey", Callable[..., Any]] = {}
+_COMPILED: dict[_RolloutKey, Callable[..., Any]] = {}
 
 
 def default_cache_dir() -> Path:

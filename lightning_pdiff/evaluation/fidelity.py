@@ -27,13 +27,13 @@ from tqdm.auto import tqdm
 
 from lightning_pdiff.archive import Archive
 from lightning_pdiff.data.datamodules import elite_batch
-from lightning_pdiff.evaluation.metrics import measure_js_divergence, mean_error_in_measure, reward_ratio
-from lightning_pdiff.evaluation.rollout_cache import RolloutCache, rollout_key
+from lightning_pdiff.evaluation.metrics import measure_js_divergence, reward_ratio
 from lightning_pdiff.evaluation.reconstruction import (
     ReconstructionResult,
     compare_reconstructions,
     reconstruct_archive,
 )
+from lightning_pdiff.evaluation.rollout_cache import RolloutCache, rollout_key
 
 #: Added to a seed to get the noise floor's reset keys (disjoint from every seed's own keys for small seeds).
 NOISE_FLOOR_SEED_OFFSET = 1_000_003

@@ -40,7 +40,7 @@ class GeneratedPolicies:
     def __len__(self) -> int:
         return self.params.shape[0]
 
-    def to(self, device: torch.device | str) -> "GeneratedPolicies":
+    def to(self, device: torch.device | str) -> GeneratedPolicies:
         return GeneratedPolicies(self.params.to(device), self.obs_mean.to(device), self.obs_var.to(device))
 
     def numpy(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

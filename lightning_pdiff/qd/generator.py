@@ -16,7 +16,8 @@ Choices that define the archive (all recorded in its metadata):
 - Policies have PPGA's layout (2x128 tanh MLP + ``actor_logstd``).
 - Each candidate is scored by the mean over ``episodes`` episodes from distinct reset keys, deterministic mean
   action. Elites picked on a single episode are mostly lucky (a single-episode walker2d archive kept 86% of its
-  reward on fresh episodes); averaging several makes the archive reproducible. The seed an elite was evaluated with is stored per elite (``extras["eval_seed"]``),
+  reward on fresh episodes); averaging several makes the archive reproducible. The seed an elite was evaluated
+  with is stored per elite (``extras["eval_seed"]``),
   so re-evaluating it with the same episodes gives back its stored objective and measures.
 - Observation normaliser: one running mean/variance over every observation seen so far (the way PPGA's
   running ``obs_rms`` accumulates). Candidates of iteration ``t`` are evaluated with the statistics as they stood

@@ -60,7 +60,8 @@ def make_archive(
     for i in range(n):
         base = parents[i % len(parents)]
         params[i] = (base + perturb * torch.randn(base.shape, generator=gen) * (base.abs().mean() + 1e-3)).numpy()
-    params[:, : spec.action_dim] = rng.uniform(-1.5, -0.5, (n, spec.action_dim)) if spec.has_logstd else params[:, : spec.action_dim]
+    if spec.has_logstd:
+        params[:, : spec.action_dim] = rng.uniform(-1.5, -0.5, (n, spec.action_dim))
 
     cells = rng.choice(grid.num_cells, size=n, replace=False)
     coords = np.stack(np.unravel_index(cells, grid.dims), 1).astype(np.float64)

@@ -46,7 +46,7 @@ class Condition:
     def batch_size(self) -> int:
         return self.tokens.shape[0]
 
-    def padded(self, num_tokens: int) -> "Condition":
+    def padded(self, num_tokens: int) -> Condition:
         """The same condition with masked zero tokens appended up to ``num_tokens``."""
         extra = num_tokens - self.tokens.shape[1]
         if extra < 0:
@@ -60,13 +60,13 @@ class Condition:
         )
 
     @staticmethod
-    def cat(conditions: Sequence["Condition"]) -> "Condition":
+    def cat(conditions: Sequence[Condition]) -> Condition:
         """Stack conditions along the batch, padding each to the longest sequence."""
         n = max(c.tokens.shape[1] for c in conditions)
         padded = [c.padded(n) for c in conditions]
         return Condition(torch.cat([c.tokens for c in padded]), torch.cat([c.mask for c in padded]))
 
-    def repeat(self, times: int) -> "Condition":
+    def repeat(self, times: int) -> Condition:
         """Each row repeated ``times`` times in place (``B -> B * times``)."""
         return Condition(self.tokens.repeat_interleave(times, 0), self.mask.repeat_interleave(times, 0))
 

@@ -8,9 +8,8 @@ normaliser, latent scale, UNet, conditioner, schedule arguments) is saved in thi
 
 from __future__ import annotations
 
-import inspect
-
 import contextlib
+import inspect
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Literal
@@ -218,7 +217,7 @@ class LatentDiffusionModule(L.LightningModule):
     def unet(self) -> ConditionalUNet:
         return self.diffusion.unet
 
-    def train(self, mode: bool = True) -> "LatentDiffusionModule":
+    def train(self, mode: bool = True) -> LatentDiffusionModule:
         super().train(mode)
         self.vae.eval()  # frozen: BatchNorm statistics must not move
         return self

@@ -38,10 +38,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from lightning_pdiff.diffusion.schedulers import DDIMScheduler, DPMSolverScheduler, NoiseSchedule, sample_loop
+from lightning_pdiff.models.ldm.conditioners import Condition, Conditioner
 
 #: The samplers :meth:`LatentDiffusion.sample` offers.
 SamplerKind = Literal["ddim", "dpm_solver"]
-from lightning_pdiff.models.ldm.conditioners import Condition, Conditioner
 
 
 def timestep_embedding(timesteps: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
@@ -560,7 +560,7 @@ class _Dense:
         self.weight_t, self.bias, self.out_channels = weight_t, bias, out_channels
 
     @classmethod
-    def of(cls, layer: MapLinear, in_channels: int, nchw_in: bool = False, nchw_out: bool = False) -> "_Dense":
+    def of(cls, layer: MapLinear, in_channels: int, nchw_in: bool = False, nchw_out: bool = False) -> _Dense:
         """A MapLinear, its input and output in (position, channel) order unless NCHW ones are asked for."""
         w = layer.linear.weight.detach()
         c_out = layer.out_channels
@@ -570,7 +570,7 @@ class _Dense:
         return cls(weight_t.reshape(w.shape[2] * w.shape[3], -1), bias if nchw_out else _sc_order(bias, c_out), c_out)
 
     @classmethod
-    def of_conv(cls, conv: nn.Conv2d, size: int, nchw_in: bool, nchw_out: bool) -> "_Dense":
+    def of_conv(cls, conv: nn.Conv2d, size: int, nchw_in: bool, nchw_out: bool) -> _Dense:
         """A padded 3x3 conv on a ``size x size`` map as one dense matrix (exact: each entry is one weight or 0),
         for inputs and outputs in NCHW or (position, channel) order: the sum over taps of a 0/1 matrix that says
         which input position each output position reads through that tap, times the tap's weights."""
@@ -588,7 +588,7 @@ class _Dense:
         return cls(dense.reshape(s * conv.in_channels, -1), bias, conv.out_channels)
 
     @classmethod
-    def of_linear_map(cls, layer: nn.Module, in_channels: int, size: int) -> "_Dense":
+    def of_linear_map(cls, layer: nn.Module, in_channels: int, size: int) -> _Dense:
         """Any linear layer of ``(B, C, size, size)`` maps (here: a strided conv, nearest upsampling + conv) as one
         dense matrix between (position, channel) orders, read off the layer's response to every one-hot map."""
         p = next(layer.parameters())
@@ -723,7 +723,7 @@ class _Linear:
         self.bias = None if bias is None else bias.detach()
 
     @classmethod
-    def of(cls, linear: nn.Linear) -> "_Linear":
+    def of(cls, linear: nn.Linear) -> _Linear:
         return cls(linear.weight, linear.bias)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:

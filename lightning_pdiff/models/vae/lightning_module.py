@@ -113,7 +113,7 @@ class VAEModule(L.LightningModule):
         self.lr = lr
 
     @classmethod
-    def from_spec(cls, spec: PolicySpec, **kwargs: Any) -> "VAEModule":
+    def from_spec(cls, spec: PolicySpec, **kwargs: Any) -> VAEModule:
         """A module for ``spec``'s architecture; ``kwargs`` are the other constructor arguments."""
         return cls(
             obs_dim=spec.obs_dim,
