@@ -106,3 +106,57 @@ def test_label_command_propagates_hand_written_labels(tmp_path, capsys):
     hand.write_text(json.dumps({"99": "x"}))
     assert main(["archive", "label", str(path), "--from-json", str(hand), "--out", str(tmp_path / "b.json")]) == 2
     assert "outside the archive" in capsys.readouterr().err
+
+
+def test_label_hits_compare_behaviour_classes_not_strings():
+    from types import SimpleNamespace
+
+    from lightning_pdiff.evaluation.label_accuracy import accuracy_summary, label_hits
+
+    archive = SimpleNamespace(env=SimpleNamespace(name="walker2d", episode_length=1000))
+    walk = dict(measures=[0.4, 0.4], speed=1.2)
+    hop = dict(measures=[0.9, 0.05], speed=1.2)
+    feats = {
+        "measures": np.array([walk["measures"], hop["measures"], walk["measures"]]),
+        "speeds": np.array([walk["speed"], hop["speed"], walk["speed"]]),
+        "lengths": np.array([1000.0, 1000.0, 200.0]),  # the third falls early
+        "heights": np.full(3, 1.15), "pitches": np.zeros(3),
+    }
+    walk_label = _text(**walk, variant=2)  # another paraphrase of the same class still counts
+    requested = [walk_label, walk_label, walk_label]
+    hits, got = label_hits(archive, requested, feats, T)
+    assert hits.tolist() == [True, False, False]
+    assert got[2] == phrase("walker2d", classify("walker2d", [0.4, 0.4], 1.2, 0.2, 1.15, 0.0, T), 2)
+    summary = accuracy_summary("walker2d", requested, hits)
+    assert summary["accuracy"] == pytest.approx(1 / 3)
+    assert summary["per_label"] == {_text(**walk): {"accuracy": pytest.approx(1 / 3), "count": 3}}
+    with pytest.raises(ValueError, match="never writes"):
+        label_hits(archive, ["dance the tango"] * 3, feats, T)
+
+
+def test_label_accuracy_is_one_for_the_elites_that_were_labelled(tmp_path):
+    import torch
+
+    from lightning_pdiff.archive import PolicySpec
+    from lightning_pdiff.evaluation.label_accuracy import label_accuracy
+    from lightning_pdiff.qd.labels import label_archive, read_thresholds, thresholds_path
+    from lightning_pdiff.testing.fixtures import make_archive
+
+    archive = make_archive(6, PolicySpec(17, 6, (16, 16)), grid_dims=(5, 5), episode_length=50)
+    labels, thresholds = label_archive(archive, episodes=2, seed=0)
+    own = tuple(torch.as_tensor(np.asarray(a)) for a in (archive.params, archive.obs_mean, archive.obs_var))
+    report = label_accuracy(archive, labels, thresholds, own, episodes=2, seed=0)
+    # The same policies with the same reset keys and thresholds behave as when they were labelled.
+    assert report["label_accuracy"] == 1.0
+    assert sum(v["count"] for v in report["label_accuracy_per_label"].values()) == 6
+    assert 0.0 <= report["noise_floor_label_accuracy"] <= 1.0
+    # Thresholds survive the JSON file `pdiff archive label` writes.
+    import dataclasses
+    import json
+
+    path = thresholds_path(tmp_path / "labels.json")
+    path.write_text(json.dumps(dataclasses.asdict(thresholds)))
+    assert read_thresholds(path) == thresholds
+    path.write_text(json.dumps({"propagated_from": "hand.json"}))
+    with pytest.raises(ValueError, match="not a label thresholds file"):
+        read_thresholds(path)

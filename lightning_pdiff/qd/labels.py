@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -203,6 +205,28 @@ def fit_thresholds(speeds: np.ndarray, length_fraction: np.ndarray, heights: np.
         height_edges=t.height_edges or edges(np.asarray(heights)[standing], [1 / 3, 2 / 3]),
         pitch_edges=t.pitch_edges or edges(np.asarray(pitches)[standing], [1 / 3, 2 / 3]),
     )
+
+
+def thresholds_path(labels_path: str | Path) -> Path:
+    """Where ``pdiff archive label`` writes the thresholds of ``labels_path`` (``x.json`` -> ``x.thresholds.json``)."""
+    return Path(labels_path).with_suffix(".thresholds.json")
+
+
+def read_thresholds(path: str | Path) -> LabelThresholds:
+    """The :class:`LabelThresholds` that ``pdiff archive label`` wrote to ``path``.
+
+    Raises:
+        ValueError: the file is not a thresholds file (e.g. it records propagated hand-written labels, which
+            have no thresholds), naming the file.
+    """
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot read label thresholds ({e})") from e
+    names = {f.name for f in dataclasses.fields(LabelThresholds)}
+    if not isinstance(data, dict) or not data or set(data) - names:
+        raise ValueError(f"{path}: not a label thresholds file (expected the keys {sorted(names)})")
+    return LabelThresholds(**{k: tuple(v) if isinstance(v, list) else float(v) for k, v in data.items()})
 
 
 def label_behaviours(env: str, measures: np.ndarray, speeds: np.ndarray, lengths: np.ndarray, episode_length: int,
