@@ -69,7 +69,7 @@ class FitProbe(L.Callback):
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking:
             return
-        from callbacks import RolloutEvaluation
+        from lightning_pdiff.callbacks import RolloutEvaluation
 
         rollout = next((cb for cb in trainer.callbacks if isinstance(cb, RolloutEvaluation)), None)
         record: dict[str, Any] = {

@@ -398,13 +398,9 @@ def _fit_config(kind: str, work: Path, accelerator: str, smoke: bool, vae_ckpt: 
         rollout["episode_length"] = 20
     trainer: dict[str, Any] = {
         "accelerator": accelerator, "devices": 1, "precision": "32-true", "max_epochs": 2 if kind == "vae" else 1,
+        # The run folder: TensorBoard logs in WORK/KIND/version_0, checkpoints (last.ckpt) in WORK/KIND/checkpoints.
         "log_every_n_steps": 1, "default_root_dir": str(work / kind), "enable_progress_bar": False,
-        "logger": {"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
-                   "init_args": {"save_dir": str(work), "name": kind}},
         "callbacks": [
-            {"class_path": "callbacks.RolloutEvaluation", "init_args": rollout},
-            {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
-             "init_args": {"dirpath": str(work / kind / "checkpoints"), "save_last": True}},
             {"class_path": "_gpu_probe.FitProbe", "init_args": {"out": str(work / f"{kind}_probe.jsonl")}},
         ],
     }
@@ -424,7 +420,8 @@ def _fit_config(kind: str, work: Path, accelerator: str, smoke: bool, vae_ckpt: 
         data = {"class_path": "lightning_pdiff.data.LatentDataModule"}
     data["init_args"] = {"archive_path": str(REPO / "data" / "walker2d_me_25x25.safetensors"), "batch_size": 32,
                          "val_fraction": 0.1}
-    cfg = {"seed_everything": 0, "model": model, "data": data, "trainer": trainer}
+    # `rollout`: the shared RolloutEvaluation of every fit (lightning_pdiff/cli/lightning.py).
+    cfg = {"seed_everything": 0, "model": model, "data": data, "trainer": trainer, "rollout": rollout}
     path = work / f"{kind}.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return path

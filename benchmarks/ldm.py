@@ -8,12 +8,13 @@ checkpoint, then times, at paper sizes (UNet base 64, (1, 2, 4), 600 cosine step
   tokenizer, or ``--text-encoder DIR`` for a real local one), fine-tuned end to end;
 * the bare UNet step (loss, backward, fused AdamW) for comparison with the research code's UNet alone;
 * sampling 50 latents with 100 DDIM steps (eta 0), without guidance and with guidance (two passes per step),
-  through the sampling path (:class:`~lightning_pdiff.models.ldm.unet.SamplingUNet`), and once through the
+  through the sampling path (:class:`~lightning_pdiff.models.ldm.sampling.SamplingUNet`), and once through the
   module's forward at every step (the reference path, ``fast=False``) for comparison.
 
-The measure-conditioned timings run twice, same VAE, data and settings: for our default UNet (``[default]``) and
-for the paper replica, the research code's UNet (``[replica]``, ``unet_options=RESEARCH_UNET`` as in
-``conf/paper/``; ``--skip-replica`` leaves it out), then their ratios.
+The measure-conditioned timings run twice, same VAE, data and training settings: for the module defaults (our UNet
+and the measured recipe, ``[default]``) and for the paper replica, the research code's UNet with the paper's
+settings (``[replica]``, ``unet_options=RESEARCH_UNET`` and ``PAPER_SETTINGS`` as in ``conf/paper/``;
+``--skip-replica`` leaves it out), then their ratios.
 
 The research code on a 2-core machine of this kind: 0.33 s per step (it re-encoded every batch through the VAE;
 its UNet alone 0.10 s) and 2.1 s for 50 latents x 100 DDIM steps.
@@ -23,8 +24,8 @@ thread, and with ``--checkpoint LDM.ckpt`` (a trained measure model) the latent 
 archive (:mod:`lightning_pdiff.evaluation.latents`). The second-to-last line is
 ``train_step_s=<median measure-conditioned step> ddim_50x100_s=<unguided sampling time>`` of the default UNet,
 with the replica's ``replica_train_step_s=... replica_ddim_50x100_s=...``; the last,
-``default_sampler_50_s=<time>``: 50 latents with the default sampler and steps (the checkpoint's, else those of
-``conf/walker2d/ldm_cpu_fourier.yaml``, the measured recipe).
+``default_sampler_50_s=<time>``: 50 latents with the default sampler and steps (the checkpoint's, else the
+module's defaults, the measured recipe).
 
     python benchmarks/ldm.py --steps 30 --repeats 3 [--threads 0] [--checkpoint runs/.../last.ckpt]
 """
@@ -46,8 +47,8 @@ import torch
 from lightning_pdiff.archive import PolicySpec, save_archive
 from lightning_pdiff.data import LatentDataModule, PolicyDataModule
 from lightning_pdiff.models.compression import count_parameters
-from lightning_pdiff.models.ldm import LatentDiffusionModule
-from lightning_pdiff.models.ldm.unet import RESEARCH_UNET
+from lightning_pdiff.models.ldm import RESEARCH_UNET, LatentDiffusionModule
+from lightning_pdiff.models.ldm.lightning_module import PAPER_SETTINGS
 from lightning_pdiff.models.vae import VAEModule
 from lightning_pdiff.testing.fixtures import make_archive
 
@@ -134,13 +135,14 @@ def _time_unet(
           f"(process CPU {bare_cpu:.4f} s)")
     model.eval()
     sample_s, sample_cpu = _timed_wall_cpu(
-        lambda: model.sample_latents(measures, num_steps=100, guidance_scale=1.0), ns.repeats
+        lambda: model.sample_latents(measures, num_steps=100, guidance_scale=1.0, sampler="ddim"), ns.repeats
     )
     guided_s, guided_cpu = _timed_wall_cpu(
-        lambda: model.sample_latents(measures, num_steps=100, guidance_scale=2.0), ns.repeats
+        lambda: model.sample_latents(measures, num_steps=100, guidance_scale=2.0, sampler="ddim"), ns.repeats
     )
     plain_s, plain_cpu = _timed_wall_cpu(
-        lambda: model.diffusion.sample(measures, model.latent_shape, 1.0, 100, 0.0, fast=False), ns.repeats
+        lambda: model.diffusion.sample(measures, model.latent_shape, 1.0, 100, 0.0, fast=False, sampler="ddim"),
+        ns.repeats,
     )
     print(f"[{name}] sample 50 latents x 100 DDIM steps: wall {sample_s:.3f} s (process CPU {sample_cpu:.3f} s)")
     print(f"[{name}]   module forward at every step (fast=False): wall {plain_s:.3f} s (process CPU {plain_cpu:.3f} s)")
@@ -178,7 +180,7 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
         spec = PolicySpec(obs_dim=17, action_dim=6, hidden_sizes=(128, 128))
         archive = make_archive(ns.elites, spec=spec, grid_dims=(50, 50), seed=0, labels=True)
         archive_path = save_archive(archive, d / "walker2d.safetensors")
-        vae = VAEModule.from_spec(spec)  # paper sizes: GHN16, (4, 4, 4) latent
+        vae = VAEModule.from_spec(spec, ghn_hidden=16)  # paper sizes: GHN16, (4, 4, 4) latent
         trainer = _trainer(1)
         trainer.fit(vae, PolicyDataModule(str(archive_path), batch_size=32))
         trainer.save_checkpoint(d / "vae.ckpt")
@@ -195,7 +197,9 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
         default_s = sampler_table(ns, model)
         if not ns.skip_replica:
             torch.manual_seed(0)
-            replica_model = LatentDiffusionModule(str(d / "vae.ckpt"), measure_dim=2, unet_options=RESEARCH_UNET)
+            replica_model = LatentDiffusionModule(
+                str(d / "vae.ckpt"), measure_dim=2, unet_options=RESEARCH_UNET, **PAPER_SETTINGS
+            )
             replica = _time_unet("replica", replica_model, dm, measures, ns)
             del replica_model
             print(
@@ -235,17 +239,6 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
 SAMPLER_ROWS = [(kind, n) for kind in ("ddim", "dpm_solver") for n in (100, 50, 20, 10, 5)]
 
 
-#: The measured recipe's LDM config, whose sampler and steps are the default the table reports without a model.
-RECIPE_CONFIG = Path(__file__).resolve().parents[1] / "conf" / "walker2d" / "ldm_cpu_fourier.yaml"
-
-
-def _recipe_sampler() -> tuple[str, int]:
-    from omegaconf import OmegaConf
-
-    args = OmegaConf.load(RECIPE_CONFIG).model.init_args
-    return str(args.get("sampler", "ddim")), int(args.get("num_sampling_steps", 100))
-
-
 def sampler_table(ns: argparse.Namespace, untrained: LatentDiffusionModule) -> float:
     """Time for 50 latents (one thread, median of ``--repeats``) and, with ``--checkpoint``, latent recall over
     the model's training archive, for DDIM and DPM-Solver++(2M) at 100, 50, 20, 10 and 5 steps. Without a
@@ -280,10 +273,8 @@ def sampler_table(ns: argparse.Namespace, untrained: LatentDiffusionModule) -> f
                 rec = latent_recall(model, archive, num_steps=n, sampler=kind)
                 row += f" {rec['recall']:7.3f} {rec['median_relative_error']:14.3f}"
             print(row)
-        if ns.checkpoint:
-            default = (str(model.hparams.get("sampler", "ddim")), int(model.hparams.num_sampling_steps))
-        else:  # the measured recipe's sampler (the untrained module's own default is the paper's DDIM/100)
-            default = _recipe_sampler()
+        # The checkpoint's, else the untrained module's: the measured recipe's (the module defaults).
+        default = (str(model.hparams.get("sampler", "ddim")), int(model.hparams.num_sampling_steps))
         if default not in times:
             times[default] = _timed_wall_cpu(lambda: model.sample_latents(
                 measures=measures, num_steps=default[1], sampler=default[0], seed=0), ns.repeats)[0]

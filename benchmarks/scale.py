@@ -104,7 +104,7 @@ def child(ns: argparse.Namespace) -> dict[str, Any]:
     warnings.filterwarnings("ignore", message=".*(val_dataloader|validation_step|limit_val_batches).*")
     import lightning as L
 
-    from callbacks import RolloutEvaluation
+    from lightning_pdiff.callbacks import RolloutEvaluation
     from lightning_pdiff.data import LatentDataModule, PolicyDataModule
     from lightning_pdiff.models.ldm import LatentDiffusionModule
     from lightning_pdiff.models.vae import VAEModule
@@ -216,8 +216,8 @@ def _compile_rollout(ns: argparse.Namespace) -> float:
     """Compile the callback's rollout once, into the persistent JAX cache, before the measured processes: each of
     them then loads it the same way, instead of the first one compiling (seconds and a gigabyte, whatever the
     archive's size)."""
-    from callbacks import RolloutEvaluation
     from lightning_pdiff.archive import PolicySpec
+    from lightning_pdiff.callbacks import RolloutEvaluation
     from lightning_pdiff.envs import get_env_spec
     from lightning_pdiff.evaluation.evaluator import Evaluator
 

@@ -83,6 +83,7 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
         head_hidden=ns.head_hidden,
         normalize=True,
         functional_weight=ns.functional_weight,
+        lr_schedule="constant",  # the step is timed without a trainer, so no schedule
     )
     # Plausible statistics so every normalisation op runs as in training.
     p = spec.num_params

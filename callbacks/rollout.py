@@ -3,16 +3,22 @@
 Every ``every_n_epochs`` epochs, at the end of validation, :class:`RolloutEvaluation`
 
 1. takes the CVT subset of the datamodule's archive (best elite of each of ``n_regions`` regions),
-2. asks the module for one policy per subset elite through :class:`RolloutPolicySource` (the VAE reconstructs
-   the elite; the LDM generates from its measures or its text label),
-3. rolls out the originals and the generated policies in the same evaluator calls (same episodes, same reset
-   keys, deterministic mean actions), and
-4. logs ``rollout/reward_ratio``, ``rollout/measure_js_divergence``, ``rollout/mean_error_in_measure``,
-   ``rollout/qd_score`` (and the originals' ``rollout/original_qd_score``) on every rank, plus a figure of
-   original vs generated measures and a heatmap of the generated objectives on rank 0.
+2. scores the module on it with :func:`~lightning_pdiff.evaluation.fidelity.rollout_and_score`, the function
+   behind ``pdiff evaluate reconstruct``: one policy per subset elite from the module's ``make_policies``
+   (:class:`~lightning_pdiff.models.protocols.PolicySource`: the VAE reconstructs the elite, the LDM generates
+   from its measures or its text label), rolled out next to the originals (same episodes, same reset keys,
+   deterministic mean actions), both inserted into an empty archive of the grid, and
+3. logs every metric of :func:`~lightning_pdiff.evaluation.fidelity.score_rollouts` as ``rollout/<name>`` on
+   every rank (``reward_ratio``, ``measure_js_divergence``, ``mean_error_in_measure``, ``qd_score``,
+   ``original_qd_score``, ``qd_ratio``, ``coverage``, ``coverage_ratio``, ``nonfinite_policies``, ...), plus
+   a figure of original vs generated measures and a heatmap of the generated objectives on rank 0.
 
-Under DDP the rollouts are shared out: the ``2m`` policies are cut into fixed-size slices, slice ``j`` is rolled
-out by rank ``j % world_size`` on its own device, and the results are summed across ranks (every other rank
+The logged values are those ``reconstruction_report`` gives for the subset with ``chunk_size=slice_size``
+and the same seed. The originals are rolled out at the first evaluation only (with the generated policies, in
+the same evaluator calls); later evaluations reuse their results, which do not change.
+
+Under DDP the rollouts are shared out: the policies are cut into fixed-size slices, slice ``j`` is rolled out by
+rank ``j % world_size`` on its own device, and the results are summed across ranks (every other rank
 contributes zeros, so the sum is exact). Each policy sits at the same position of the same slice whatever the
 number of processes, so the logged values equal a single-process run bit for bit. Every rank takes part in the
 one collective, so none waits forever. The evaluator is built and compiled once, at the first evaluation. On a
@@ -23,33 +29,21 @@ sees only that GPU (no context on the other ranks' GPUs).
 from __future__ import annotations
 
 import logging
-import math
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
 
 from lightning_pdiff.archive import Archive, ArchiveError, cvt_subset
-from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP
-from lightning_pdiff.data.datamodules import elite_batch
+from lightning_pdiff.data.datamodules import elite_batch  # noqa: F401  (re-exported by callbacks/__init__.py)
+from lightning_pdiff.models.protocols import PolicySource
 
 log = logging.getLogger(__name__)
 
-
-@runtime_checkable
-class RolloutPolicySource(Protocol):
-    """What a LightningModule offers the rollout callback.
-
-    ``rollout_policies`` gets the subset elites as a batch (the keys of
-    :class:`~lightning_pdiff.data.ArchiveDataset` items, tensors on the module's device, plus ``label`` when the
-    archive has labels) and returns ``(params (m, P), obs_mean (m, obs), obs_var (m, obs))`` in archive units,
-    one generated policy per elite, deterministic for ``seed``.
-    """
-
-    def rollout_policies(
-        self, elites: dict[str, Any], seed: int
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
+#: The old name of :class:`~lightning_pdiff.models.protocols.PolicySource` (what a module offers this callback),
+#: kept for imports.
+RolloutPolicySource = PolicySource
 
 
 class RolloutEvaluation(L.Callback):
@@ -90,13 +84,18 @@ class RolloutEvaluation(L.Callback):
         self.log_figures = log_figures
         self._archive: Archive | None = None
         self._indices: np.ndarray | None = None
+        self._subset: Archive | None = None
         self._evaluator: Any = None
+        self._originals: Any = None  # the subset's own Rollouts, after the first evaluation
         self.last_metrics: dict[str, float] = {}
 
     # ------------------------------------------------------------------ setup
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        if not isinstance(pl_module, RolloutPolicySource):
-            raise TypeError(f"{type(pl_module).__name__} has no rollout_policies(elites, seed): cannot evaluate rollouts")
+        if not isinstance(pl_module, PolicySource):
+            renamed = " (rollout_policies is now called make_policies)" if hasattr(pl_module, "rollout_policies") else ""
+            raise TypeError(
+                f"{type(pl_module).__name__} has no make_policies(elites, seed){renamed}: cannot evaluate rollouts"
+            )
         dm = trainer.datamodule
         archive = getattr(dm, "archive", None)
         if not isinstance(archive, Archive):
@@ -112,17 +111,16 @@ class RolloutEvaluation(L.Callback):
         check_archive_fits(archive, get_env_spec(archive.env.name))
         self._archive = archive
         self._indices = cvt_subset(archive, self.n_regions, seed=self.cvt_seed)
+        self._subset = archive.select(self._indices)
+        self._originals = None
 
     def _get_evaluator(self) -> Any:
         if self._evaluator is None:
-            from lightning_pdiff.evaluation.evaluator import Evaluator
+            from lightning_pdiff.evaluation.fidelity import RolloutSettings, make_evaluator
 
-            env = self._archive.env
-            self._evaluator = Evaluator(
-                env.name, self._archive.spec, num_policies=self.slice_size, num_episodes=self.num_episodes,
-                episode_length=self.episode_length or env.episode_length, backend=env.backend,
-                chunk_size=self.slice_size,
-            )
+            settings = RolloutSettings(num_episodes=self.num_episodes, episode_length=self.episode_length,
+                                       chunk_size=self.slice_size)
+            self._evaluator = make_evaluator(self._archive, settings)
         return self._evaluator
 
     # ------------------------------------------------------------------ hook
@@ -139,65 +137,36 @@ class RolloutEvaluation(L.Callback):
 
     @torch.no_grad()
     def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> tuple[dict[str, float], dict[str, np.ndarray]]:
-        """Generate, roll out (shared across ranks), gather, and compute the metrics."""
-        from lightning_pdiff.evaluation.metrics import mean_error_in_measure, measure_js_divergence, reward_ratio
+        """Generate, roll out (shared across ranks), gather, and compute the metrics (:func:`rollout_and_score`)."""
+        from lightning_pdiff.evaluation.fidelity import rollout_and_score
 
-        archive, idx = self._archive, self._indices
-        batch = elite_batch(archive, idx, pl_module.device)
+        device = pl_module.device
+
+        def sum_across_ranks(t: torch.Tensor) -> torch.Tensor:
+            return trainer.strategy.reduce(t.to(device), reduce_op="sum")
+
+        _pin_jax_to(device)  # before the evaluator starts JAX
+        evaluator = self._get_evaluator()
         was_training = pl_module.training
         pl_module.eval()
         try:
-            gen_params, gen_mean, gen_var = pl_module.rollout_policies(batch, seed=self.seed)
+            with _jax_device_for(device, trainer.local_rank):
+                scored = rollout_and_score(
+                    pl_module, self._subset, evaluator, self.seed, originals=self._originals,
+                    generate_batch=len(self._subset), device=device, rank=trainer.global_rank,
+                    world_size=trainer.world_size, sum_across_ranks=sum_across_ranks,
+                )
         finally:
             pl_module.train(was_training)
-        m = len(idx)
-        params = torch.cat([batch["params"], gen_params.float()]).cpu()
-        obs_mean = torch.cat([batch["obs_mean"], gen_mean.float()]).cpu()
-        obs_var = torch.cat([batch["obs_var"], gen_var.float()]).cpu()
-
-        k = archive.measure_dim
-        # Columns: objective, mean length, nonfinite flag, k measures.
-        out = torch.zeros(2 * m, 3 + k, dtype=torch.float64)
-        rank, world = trainer.global_rank, trainer.world_size
-        n_slices = math.ceil(2 * m / self.slice_size)
-        mine = [j for j in range(n_slices) if j % world == rank]
-        if mine:
-            _pin_jax_to(pl_module.device)  # before the evaluator starts JAX
-            evaluator = self._get_evaluator()
-            with _jax_device_for(pl_module.device, trainer.local_rank):
-                for j in mine:
-                    s = slice(j * self.slice_size, min((j + 1) * self.slice_size, 2 * m))
-                    res = evaluator.evaluate(params[s].contiguous(), obs_mean[s].contiguous(), obs_var[s].contiguous(),
-                                             seed=self.seed)
-                    out[s, 0] = torch.from_numpy(res.objectives)
-                    out[s, 1] = torch.from_numpy(res.episode_lengths.mean(1).astype(np.float64))
-                    out[s, 2] = torch.from_numpy(res.nonfinite.astype(np.float64))
-                    out[s, 3:] = torch.from_numpy(res.measures)
-        # NaN (a blown-up policy) would poison the sum: a finite placeholder goes through, the flag carries the fact.
-        out = torch.nan_to_num(out, nan=0.0)
-        if world > 1:
-            out = trainer.strategy.reduce(out.to(pl_module.device), reduce_op="sum").cpu()
-        out_np = out.numpy()
-        out_np[out_np[:, 2] > 0, 3:] = np.nan
-        out_np[out_np[:, 2] > 0, 0] = np.nan
-        orig, gen = out_np[:m], out_np[m:]
-        gen_obj = gen[:, 0]
-        offset = QD_OFFSETS_PER_STEP.get(archive.env.name, 0.0)
-        metrics = {
-            "reward_ratio": reward_ratio(gen_obj, orig[:, 0]),
-            "measure_js_divergence": measure_js_divergence(gen[:, 3:], orig[:, 3:]),
-            "mean_error_in_measure": mean_error_in_measure(batch["measures"].cpu().numpy(), gen[:, 3:]),
-            "qd_score": float(np.nansum(gen_obj + offset * gen[:, 1])),
-            "original_qd_score": float(np.nansum(orig[:, 0] + offset * orig[:, 1])),
-            "nonfinite_policies": float(gen[:, 2].sum()),
-        }
+        self._originals = scored.original_rollouts
+        orig, gen = scored.original_rollouts, scored.generated_rollouts
         arrays = {
-            "original_measures": orig[:, 3:],
-            "generated_measures": gen[:, 3:],
-            "generated_objectives": gen_obj,
-            "original_objectives": orig[:, 0],
+            "original_measures": orig.measures,
+            "generated_measures": gen.measures,
+            "generated_objectives": gen.objectives,
+            "original_objectives": orig.objectives,
         }
-        return metrics, arrays
+        return dict(scored.metrics), arrays
 
     def _log_figures(self, trainer: L.Trainer, arrays: dict[str, np.ndarray]) -> None:
         experiment = getattr(trainer.logger, "experiment", None)

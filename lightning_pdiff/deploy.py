@@ -20,9 +20,9 @@ import dataclasses
 import functools
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -31,6 +31,10 @@ from safetensors.torch import save as safetensors_bytes
 
 from lightning_pdiff.archive import files
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec, normalize_obs
+
+if TYPE_CHECKING:  # a policy file is read with torch and safetensors only: no Lightning, no JAX
+    from lightning_pdiff.models.loading import LoadedModel
+    from lightning_pdiff.models.protocols import GeneratedPolicies
 
 FORMAT_NAME = "lightning_pdiff.policy"
 FORMAT_VERSION = 1
@@ -132,15 +136,6 @@ def _problems(tensors: Mapping[str, torch.Tensor]) -> list[str]:
     return out
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file next to ``path``, then rename it: a crash never leaves half a file.
-
-    Raises:
-        WriteError: the file cannot be written; ``path`` is left as it was.
-    """
-    files.write_atomic(path, data)
-
-
 def save_policy(
     path: str | os.PathLike,
     spec: PolicySpec,
@@ -184,8 +179,62 @@ def save_policy(
         "spec": json.dumps(spec.to_dict()),
         "metadata": json.dumps(dict(metadata or {})),
     }
-    write_atomic(path, safetensors_bytes(tensors, metadata=header))
+    files.write_atomic(path, safetensors_bytes(tensors, metadata=header))
     return path
+
+
+# ------------------------------------------------------------------------------------- from a checkpoint
+def policy_condition(loaded: LoadedModel, measures: Sequence[float] | None = None,
+                     text: str | None = None) -> dict[str, Any]:
+    """``{"measures": [k floats]}`` or ``{"text": str}``, checked against the model's conditioning.
+
+    Raises:
+        ValueError: the other kind of condition, another number of measures, or an empty text.
+    """
+    conditioning = loaded.conditioning
+    hparams = loaded.model.hparams
+    if conditioning == "measures":
+        if measures is None:
+            raise ValueError(f"{loaded.path}: is conditioned on measures: pass --measures with "
+                             f"{hparams.measure_dim} values, not --text")
+        if len(measures) != hparams.measure_dim:
+            raise ValueError(f"{loaded.path}: expects {hparams.measure_dim} measures, got {len(measures)} "
+                             f"({' '.join(map(str, measures))})")
+        return {"measures": [float(m) for m in measures]}
+    if text is None:
+        raise ValueError(f"{loaded.path}: is conditioned on text: pass --text \"...\", not --measures")
+    if not text.strip():
+        raise ValueError("--text is empty")
+    return {"text": text}
+
+
+def generate_policy(loaded: LoadedModel, condition: Mapping[str, Any], seed: int = 0,
+                    guidance_scale: float | None = None, num_steps: int | None = None) -> GeneratedPolicies:
+    """One policy for a :func:`policy_condition` (``None`` settings: the model's)."""
+    kwargs = dict(guidance_scale=guidance_scale, num_steps=num_steps, seed=seed)
+    if "measures" in condition:
+        return loaded.model.generate(measures=torch.tensor([condition["measures"]], dtype=torch.float32), **kwargs)
+    return loaded.model.generate(texts=[condition["text"]], **kwargs)
+
+
+def policy_metadata(loaded: LoadedModel, condition: Mapping[str, Any], env: Mapping[str, Any], seed: int = 0,
+                    guidance_scale: float | None = None, num_steps: int | None = None) -> dict[str, Any]:
+    """What a policy file records about how :func:`generate_policy` made the policy."""
+    from lightning_pdiff import __version__
+
+    hparams = loaded.model.hparams
+    return {
+        "env": dict(env),
+        "conditioning": loaded.conditioning,
+        "condition": dict(condition),
+        "seed": seed,
+        "guidance_scale": float(hparams.guidance_scale if guidance_scale is None else guidance_scale),
+        "num_steps": int(hparams.num_sampling_steps if num_steps is None else num_steps),
+        "checkpoint": str(Path(loaded.path).resolve()),
+        "checkpoint_epoch": loaded.epoch,
+        "archive": loaded.archive_path,
+        "lightning_pdiff_version": __version__,
+    }
 
 
 # ------------------------------------------------------------------------------------------------- reading
@@ -395,5 +444,5 @@ def render_episode_html(
     length, episode_return = _episode_length_and_return(rewards, dones)
     frames = [first] + [first.replace(x=jax.tree.map(lambda a, t=t: a[t], xs)) for t in range(length)]
     page = html.render(locomotion.brax_env.sys, frames, height="100vh", colab=False)
-    write_atomic(path, page.encode("utf-8"))
+    files.write_atomic(path, page.encode("utf-8"))
     return RenderedEpisode(path, episode_return, length, settings)

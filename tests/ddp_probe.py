@@ -1,4 +1,4 @@
-"""Test-only callback: what :class:`~callbacks.RolloutEvaluation` computed and logged on this rank, as JSON.
+"""Test-only callback: what :class:`~lightning_pdiff.callbacks.RolloutEvaluation` computed and logged on this rank, as JSON.
 
 The DDP test adds it on the command line (with ``tests/`` on ``PYTHONPATH``)::
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import lightning as L
 
-from callbacks import RolloutEvaluation
+from lightning_pdiff.callbacks import RolloutEvaluation
 
 
 class RolloutProbe(L.Callback):

@@ -495,14 +495,14 @@ def test_an_unknown_env_is_one_line_before_any_work(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------------------------- 9. permissions
 def test_written_files_get_the_usual_permissions(tiny_models, tmp_path):
-    from lightning_pdiff.cli.reconstruct import _write_json_atomic
+    from lightning_pdiff.archive.files import write_atomic
 
     old = os.umask(0o022)
     try:
         policy = tmp_path / "p.safetensors"
         assert main(["sample", "--checkpoint", str(tiny_models["ldm"]), "--measures", "0.3", "0.6",
                      "--out", str(policy)]) == 0
-        _write_json_atomic(tmp_path / "report.json", {"a": 1})
+        write_atomic(tmp_path / "report.json", '{"a": 1}')  # what every report and labels file goes through
         archive = save_archive(load_archive(tiny_models["archive"]), tmp_path / "a.safetensors")
     finally:
         os.umask(old)

@@ -32,10 +32,13 @@ pytestmark = pytest.mark.slow
 TESTS = Path(__file__).resolve().parent
 TINY_CONFIG = TESTS / "conf" / "vae_tiny.yaml"
 N_ELITES, BATCH, VAL_FRACTION = 30, 8, 0.2  # the archive below; batch and split as in the tiny config
+RUN = Path("logs") / "vae_tiny"  # the tiny config's trainer.default_root_dir: version_N/ and checkpoints/
 STEPS_PER_EPOCH = math.ceil((N_ELITES - math.ceil(N_ELITES * VAL_FRACTION)) / BATCH)
+#: Every rollout/* metric (lightning_pdiff.evaluation.fidelity.score_rollouts).
 ROLLOUT_METRICS = (
     "reward_ratio", "measure_js_divergence", "mean_error_in_measure", "qd_score", "original_qd_score",
-    "nonfinite_policies",
+    "nonfinite_policies", "coverage", "original_coverage", "qd_ratio", "qd_ratio_pyribs", "coverage_ratio",
+    "original_mean_error_in_measure",
 )
 #: Generous on 2 busy cores: a process spends ~20 s importing and loading the compiled rollout.
 TIMEOUT_S = 420
@@ -118,7 +121,7 @@ def fitted(tmp_path_factory, archive_path) -> Path:
 
 
 def test_fit_logs_rollout_metrics_and_figures(fitted):
-    ea = events(fitted / "logs" / "vae_tiny" / "version_0")
+    ea = events(fitted / RUN / "version_0")
     scalars = ea.Tags()["scalars"]
     values = {}
     for name in ROLLOUT_METRICS:
@@ -141,13 +144,13 @@ def test_fit_logs_rollout_metrics_and_figures(fitted):
 
 
 def test_fit_saves_resolved_config_and_hyperparameters(fitted, archive_path):
-    version = fitted / "logs" / "vae_tiny" / "version_0"
+    version = fitted / RUN / "version_0"
     text = (version / "config.yaml").read_text()
     assert "${" not in text
     config = yaml.safe_load(text)
     assert config["model"]["init_args"]["ghn_hidden"] == 8
     assert config["data"]["init_args"]["archive_path"] == str(archive_path)
-    assert config["trainer"]["callbacks"][1]["init_args"]["every_n_epochs"] == 1  # the interpolation, resolved
+    assert config["rollout"]["every_n_epochs"] == 1 and config["trainer"]["default_root_dir"] == str(RUN)
 
     hparams = load_hparams_from_yaml(version / "hparams.yaml")
     # Model arguments, the sizes linked in from the archive, and the data module's arguments.
@@ -163,14 +166,14 @@ def test_fit_saves_resolved_config_and_hyperparameters(fitted, archive_path):
 def test_validate_from_an_explicit_checkpoint_file(fitted, archive_path):
     """A VAE checkpoint file re-feeds its hyperparameters; links the VAE does not take (measure_dim) are not among them."""
     rc, out = _run(fitted, _command("validate", archive_path, "--trainer.logger=false",
-                                    f"--ckpt_path={fitted / 'checkpoints' / 'last.ckpt'}"), "validate_file.log")
+                                    f"--ckpt_path={fitted / RUN / 'checkpoints' / 'last.ckpt'}"), "validate_file.log")
     assert rc == 0, out[-4000:]
     assert "rollout/reward_ratio" in out
 
 
 # ------------------------------------------------------------------------------------------ kill and resume
 def test_killed_fit_resumes_from_its_last_checkpoint(tmp_path, archive_path):
-    last = tmp_path / "checkpoints" / "last.ckpt"
+    last = tmp_path / RUN / "checkpoints" / "last.ckpt"
     proc, log = _start(tmp_path, _command("fit", archive_path, "--trainer.max_epochs=1000"), "killed.log")
     try:
         deadline = time.monotonic() + TIMEOUT_S
@@ -189,7 +192,7 @@ def test_killed_fit_resumes_from_its_last_checkpoint(tmp_path, archive_path):
     assert f"Restoring states from the checkpoint path at {last}" in out
     assert checkpoint_position(last) == (epoch + 1, (epoch + 2) * STEPS_PER_EPOCH)
     # The resumed run logs to a new version and trains exactly one more epoch, with a rollout after it.
-    resumed = max((tmp_path / "logs" / "vae_tiny").iterdir(), key=lambda p: int(p.name.split("_")[1]))
+    resumed = max((tmp_path / RUN).glob("version_*"), key=lambda p: int(p.name.split("_")[1]))
     assert resumed.name != "version_0"
     ea = events(resumed)
     assert {e.value for e in ea.Scalars("epoch")} == {float(epoch + 1)}
@@ -214,7 +217,7 @@ def test_ddp_rollouts_are_identical_on_both_ranks_and_equal_single_process(tmp_p
     # The same last checkpoint, validated by one process (current_epoch 0 there, so every_n_epochs 1 fires).
     pdiff(tmp_path, _command("validate", archive_path, "--trainer.logger=false", "--ckpt_path=last",
                              f"--trainer.callbacks+={probe}"), "single_validate.log")
-    assert checkpoint_position(tmp_path / "checkpoints" / "last.ckpt")[0] == 1
+    assert checkpoint_position(tmp_path / RUN / "checkpoints" / "last.ckpt")[0] == 1
 
     records = _probe_records(tmp_path / "probe")
     assert set(records) == {("fit", e, r) for e in (0, 1) for r in (0, 1)} | {("validate", 0, 0)}
@@ -231,6 +234,6 @@ def test_ddp_rollouts_are_identical_on_both_ranks_and_equal_single_process(tmp_p
     # Bit for bit: each policy sits at the same position of the same fixed-size slice with 1 or 2 processes.
     assert single["computed"] == records[("fit", 1, 0)]["computed"]
     # The TensorBoard log (rank 0) holds the same values.
-    ea = events(tmp_path / "logs" / "vae_tiny" / "version_0")
+    ea = events(tmp_path / RUN / "version_0")
     for name, value in records[("fit", 1, 0)]["logged"].items():
         assert ea.Scalars(name)[-1].value == value

@@ -293,3 +293,14 @@ def test_compose_help_names_the_paper_protocol_and_the_baseline(capsys) -> None:
     assert main(["evaluate", "compose", "--help"]) == 0
     text = capsys.readouterr().out
     assert "--protocol" in text and "{archive,paper}" in text and "--with-baseline" in text
+
+
+def test_labels_file_replaces_the_archives_labels(tiny_models, tmp_path) -> None:
+    """--labels (e.g. from `pdiff archive label`) is the label set composition draws from."""
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({str(i): ("hop in place" if i % 2 else "walk forward slowly") for i in range(30)}))
+    out = tmp_path / "out"
+    assert _compose("--checkpoint", str(tiny_models["ldm_text"]), "--labels", str(labels), "--out", str(out),
+                    "--label-exclude", "hop", *TINY_RUN) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["labels"] == ["walk forward slowly"]

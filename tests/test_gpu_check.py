@@ -136,7 +136,7 @@ def test_gpu_check_on_cpu_skips_the_gpu_parts_and_writes_its_json(tmp_path):
 PIN_PROBE = textwrap.dedent(
     """
     import json, sys, torch
-    from callbacks.rollout import _pin_jax_to
+    from lightning_pdiff.callbacks.rollout import _pin_jax_to
     import jax
     import jax.numpy as jnp
     if sys.argv[1] == "started":

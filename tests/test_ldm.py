@@ -22,8 +22,8 @@ from lightning_pdiff.models.ldm import (
     LatentDiffusionModule,
     MapLinear,
     MeasureConditioner,
+    SamplingUNet,
 )
-from lightning_pdiff.models.ldm.unet import SamplingUNet
 from lightning_pdiff.models.protocols import GeneratedPolicies, PolicyGenerator
 from lightning_pdiff.models.vae import VAEModule
 from lightning_pdiff.testing.fixtures import make_archive
@@ -312,7 +312,7 @@ def test_checkpoint_generates_the_same_policies_without_the_vae_file(fitted_ldm)
     with pytest.raises(ValueError, match="conditioned on measures"):
         model.generate(texts=["walk"])
     # The rollout callback's entry point gives the same policies as generate() for the same seed.
-    params, _, obs_var = model.rollout_policies({"measures": measures}, seed=3)
+    params, _, obs_var = model.make_policies({"measures": measures}, seed=3)
     assert torch.equal(params, model.generate(measures=measures, seed=3).params) and obs_var.shape == (5, 5)
 
 
@@ -333,7 +333,9 @@ def test_text_conditioned_module_trains_its_encoder_with_its_own_learning_rate(l
     trainer = _trainer(3)
     trainer.fit(model, LatentDataModule(str(archive_path), batch_size=16, use_labels=True))
     groups = trainer.optimizers[0].param_groups
-    assert [g["lr"] for g in groups] == [1e-3, 5e-4]
+    # Each group starts at its own rate (the default cosine schedule then decays both by the same factor).
+    assert [g["initial_lr"] for g in groups] == [1e-3, 5e-4]
+    assert groups[0]["lr"] / groups[1]["lr"] == pytest.approx(2.0)
     after = model.conditioner.encoder.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)  # fine-tuned end to end
     out = model.generate(texts=["walk", "hop on one foot"], num_steps=5)
@@ -361,9 +363,9 @@ def test_fourier_measure_encoder_and_cosine_schedule_train_and_reload(ldm_data, 
     )
 
 
-def test_dpm_solver_sampler_is_an_option_and_a_default(tiny_models):
-    """``sampler="dpm_solver"`` samples deterministically, differs from DDIM, and becomes the default through
-    the ``sampler`` hyperparameter; DDIM's eta has no meaning for it."""
+def test_dpm_solver_sampler_is_the_default_and_ddim_an_option(tiny_models):
+    """``sampler="dpm_solver"`` (the module default) samples deterministically and differs from DDIM, which the
+    ``sampler`` hyperparameter makes the default instead; DDIM's eta has no meaning for DPM-Solver."""
     from lightning_pdiff.models.loading import load_model
 
     model = load_model(tiny_models["ldm"]).model
@@ -372,9 +374,63 @@ def test_dpm_solver_sampler_is_an_option_and_a_default(tiny_models):
     again = model.sample_latents(measures=measures, num_steps=5, sampler="dpm_solver", seed=3)
     ddim = model.sample_latents(measures=measures, num_steps=5, sampler="ddim", seed=3)
     assert torch.isfinite(dpm).all() and torch.equal(dpm, again) and not torch.allclose(dpm, ddim)
-    model.hparams.sampler = "dpm_solver"
+    assert model.hparams.sampler == "dpm_solver"
     assert torch.equal(model.sample_latents(measures=measures, num_steps=5, seed=3), dpm)
+    model.hparams.sampler = "ddim"
+    assert torch.equal(model.sample_latents(measures=measures, num_steps=5, seed=3), ddim)
     with pytest.raises(ValueError, match="deterministic"):
-        model.sample_latents(measures=measures, num_steps=5, eta=0.5, seed=3)
+        model.sample_latents(measures=measures, num_steps=5, sampler="dpm_solver", eta=0.5, seed=3)
     with pytest.raises(ValueError, match="unknown sampler"):
         model.sample_latents(measures=measures, num_steps=5, sampler="euler", seed=3)
+
+
+def test_generate_takes_the_sampling_settings_as_keywords_only(fitted_ldm):
+    model, dm, _ = fitted_ldm
+    measures = torch.tensor(dm.archive.measures[:2])
+    with pytest.raises(TypeError):
+        model.generate(measures, None, 1.0, 5)  # guidance and steps by position: refused
+    with pytest.raises(TypeError):
+        model.sample_latents(measures, None, 1.0, 5)
+    a = model.generate(measures, num_steps=5, sampler="ddim", eta=0.0, seed=1)
+    z = model.sample_latents(measures, num_steps=5, sampler="ddim", eta=0.0, seed=1)
+    torch.testing.assert_close(a.params, model.vae.decode(z)[0])
+
+
+def test_a_checkpoint_from_before_the_recipe_defaults_rebuilds_as_it_was_trained(ldm_data, tmp_path):
+    """A checkpoint written before ``condition_embedding``, ``measure_fourier_features`` and ``sampler`` existed
+    (trained, then, with the paper's settings) rebuilds with those settings, not today's defaults."""
+    from lightning_pdiff.models.ldm.lightning_module import PAPER_SETTINGS
+
+    model = LatentDiffusionModule(str(ldm_data[1]), measure_dim=2, measure_hidden=16, num_train_steps=100,
+                                  **PAPER_SETTINGS, **TINY_UNET)
+    model.latent_scale.fill_(1.0)
+    hparams = {k: v for k, v in model.hparams.items() if k not in PAPER_SETTINGS}
+    rebuilt = LatentDiffusionModule(**LatentDiffusionModule.checkpoint_arguments(hparams))
+    rebuilt.load_state_dict(model.state_dict())  # strict: the same layers
+    assert {k: rebuilt.hparams[k] for k in PAPER_SETTINGS} == PAPER_SETTINGS
+    measures = torch.rand(3, 2, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(rebuilt.generate(measures, seed=2).params, model.generate(measures, seed=2).params)
+    # A checkpoint that records them keeps its own values.
+    assert LatentDiffusionModule.checkpoint_arguments(dict(model.hparams)) == dict(model.hparams)
+
+
+def test_a_checkpoint_older_than_the_measured_defaults_loads_with_what_it_was_trained_with(tiny_models, tmp_path):
+    """A checkpoint written before an argument of PAPER_SETTINGS existed records no value for it; it was trained
+    with the old (paper) default, so that is what load_model must rebuild, not today's measured default."""
+    from lightning_pdiff.models.ldm.lightning_module import PAPER_SETTINGS
+    from lightning_pdiff.models.loading import load_model
+
+    ckpt = torch.load(tiny_models["ldm"], map_location="cpu", weights_only=True)
+    hp = {k: v for k, v in ckpt["hyper_parameters"].items() if not k.startswith("_")}
+    old = LatentDiffusionModule(**{**hp, **PAPER_SETTINGS})
+    state = old.state_dict()  # the trained tensors where shapes agree (the VAE, the latent scale, ...)
+    state.update({k: v for k, v in ckpt["state_dict"].items() if k in state and v.shape == state[k].shape})
+    old.load_state_dict(state)
+    ckpt["state_dict"] = state
+    ckpt["hyper_parameters"] = {k: v for k, v in ckpt["hyper_parameters"].items() if k not in PAPER_SETTINGS}
+    path = tmp_path / "old.ckpt"
+    torch.save(ckpt, path)
+    model = load_model(path).model
+    for key, value in PAPER_SETTINGS.items():
+        assert model.hparams[key] == value, key
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in old.state_dict().items() if torch.is_tensor(v))

@@ -9,6 +9,7 @@ table stays true.
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 import lightning as L
@@ -19,9 +20,10 @@ import yaml
 from lightning_pdiff.archive import PolicySpec, save_archive
 from lightning_pdiff.data import LatentDataModule, PolicyDataModule
 from lightning_pdiff.models.compression import count_parameters
-from lightning_pdiff.models.ldm import Condition, ConditionalUNet, LatentDiffusionModule
-from lightning_pdiff.models.ldm.unet import RESEARCH_UNET, SamplingUNet
+from lightning_pdiff.models.ldm import RESEARCH_UNET, Condition, ConditionalUNet, LatentDiffusionModule, SamplingUNet
+from lightning_pdiff.models.ldm.lightning_module import PAPER_SETTINGS as PAPER_LDM
 from lightning_pdiff.models.vae import VAEModule
+from lightning_pdiff.models.vae.lightning_module import PAPER_SETTINGS as PAPER_VAE
 from lightning_pdiff.models.vae.torch_model import (
     PolicyVAE,
     ResearchGraphHyperNetwork,
@@ -87,7 +89,45 @@ def test_replica_decoder_and_encoder_have_the_research_parameter_counts():
     assert count_parameters(vae.encoder) == RESEARCH_ENCODER + logstd_branch == 2_924_480
 
 
-def test_our_defaults_are_unchanged():
+ENVS = ("ant", "halfcheetah", "hopper", "humanoid", "walker2d")
+
+
+def _defaults(cls: type) -> dict:
+    return {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+@pytest.mark.parametrize("env", ENVS)
+def test_every_paper_config_spells_out_the_paper_settings_the_defaults_left(env):
+    """The module defaults are the measured recipe; a replica config must not inherit it."""
+    vae, ldm = (_init_args(CONF / "paper" / env / f"{m}.yaml") for m in ("vae", "ldm"))
+    assert {k: vae.get(k) for k in PAPER_VAE} == PAPER_VAE
+    assert {k: ldm.get(k) for k in PAPER_LDM} == PAPER_LDM
+    # Each of them is a setting whose default the recipe changed.
+    assert all(_defaults(VAEModule)[k] != v for k, v in PAPER_VAE.items())
+    assert all(_defaults(LatentDiffusionModule)[k] != v for k, v in PAPER_LDM.items())
+
+
+#: The measured recipe (README "Fidelity on the shipped archive"), which the per-env configs take from the module
+#: defaults: the settings the walker2d recipe configs spelled out before they became the defaults.
+MEASURED_VAE = dict(latent_shape=(4, 4, 4), ghn_hidden=32, normalize=True, kl_coef=1e-6, functional_weight=0.0, lr=1e-3,
+                    lr_schedule="cosine", lr_final_fraction=0.01)
+MEASURED_LDM = dict(
+    conditioning="measures", condition_embedding=True, measure_fourier_features=64, measure_fourier_scale=10.0,
+    model_channels=64, channel_mult=(1, 2, 4), num_res_blocks=1, num_heads=4, d_cond=256, num_train_steps=600,
+    beta_schedule="cosine", prediction_type="sample", cond_dropout=0.1, lr=1e-3, lr_schedule="cosine",
+    lr_final_fraction=0.01, sampler="dpm_solver", num_sampling_steps=5, eta=0.0, guidance_scale=1.0,
+)
+
+
+@pytest.mark.parametrize("module, recipe", [(VAEModule, MEASURED_VAE), (LatentDiffusionModule, MEASURED_LDM)])
+def test_the_module_defaults_are_the_measured_recipe(module, recipe):
+    defaults = _defaults(module)
+    assert {k: defaults[k] for k in recipe} == recipe
+
+
+def test_our_layout_sizes_are_unchanged():
+    # The networks' own defaults (GHN16, the condition through cross-attention only), the README's table.
     vae = PolicyVAE(WALKER2D)
     assert count_parameters(vae.decoder) == 2_574_894
     assert count_parameters(vae.encoder) == 262_752

@@ -18,15 +18,9 @@ pytestmark = pytest.mark.slow
 def shrunk(name: str, tmp: Path) -> Path:
     """The shipped quickstart config with 1 epoch of 2 batches, rollouts at that epoch, outputs under ``tmp``."""
     cfg = yaml.safe_load((ROOT / "conf" / "quickstart" / f"{name}.yaml").read_text())
-    t = cfg["trainer"]
-    t.update(max_epochs=1, limit_train_batches=2, limit_val_batches=1, default_root_dir=str(tmp / name))
-    t["logger"]["init_args"]["save_dir"] = str(tmp)
-    for cb in t["callbacks"]:
-        args = cb["init_args"]
-        if cb["class_path"].endswith("RolloutEvaluation"):
-            args.update(every_n_epochs=1, n_regions=8)
-        else:
-            args.update(dirpath=str(tmp / name / "checkpoints"), every_n_epochs=1)
+    # The run folder decides where the logs (tmp/NAME/version_0) and checkpoints (tmp/NAME/checkpoints) go.
+    cfg["trainer"].update(max_epochs=1, limit_train_batches=2, limit_val_batches=1, default_root_dir=str(tmp / name))
+    cfg["rollout"].update(every_n_epochs=1, n_regions=8)  # the checkpoints follow the rollout cadence
     cfg["data"]["init_args"]["archive_path"] = str(ROOT / "data" / "walker2d_me_25x25.safetensors")
     out = tmp / f"{name}.yaml"
     out.write_text(yaml.safe_dump(cfg))

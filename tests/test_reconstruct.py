@@ -38,7 +38,7 @@ def _report(out: Path) -> dict:
 class Identity:
     """A "model" that returns the elites themselves."""
 
-    def rollout_policies(self, elites, seed):
+    def make_policies(self, elites, seed):
         return elites["params"], elites["obs_mean"], elites["obs_var"]
 
 
@@ -104,13 +104,13 @@ def test_pca_baseline_round_trip_and_report(tiny_models, tmp_path):
     full = PCABaseline(archive, components=len(archive) - 1)
     batch = {k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in
              (("params", archive.params), ("obs_mean", archive.obs_mean), ("obs_var", archive.obs_var))}
-    params, mean, var = full.rollout_policies(batch)
+    params, mean, var = full.make_policies(batch)
     # N - 1 components span the centred data of N elites: reconstruction is exact up to float32 rounding.
     torch.testing.assert_close(params, batch["params"], atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(var, batch["obs_var"], atol=1e-4, rtol=1e-4)
     assert full.explained_variance_ratio == pytest.approx(1.0)
     small = PCABaseline(archive, components=2)
-    err_small = (small.rollout_policies(batch)[0] - batch["params"]).pow(2).mean()
+    err_small = (small.make_policies(batch)[0] - batch["params"]).pow(2).mean()
     assert small.explained_variance_ratio < 1.0 and err_small > 1e3 * (params - batch["params"]).pow(2).mean()
 
     out = tmp_path / "pca"
@@ -206,3 +206,123 @@ def test_the_rollout_cache_skips_the_archives_own_passes_and_changes_nothing(tin
     calls.clear()
     reconstruction_report(Identity(), other, (0,), SETTINGS, show_progress=False, cache=cache)
     assert len(calls) == 3
+
+
+@pytest.mark.parametrize("kind", ["vae", "ldm"])
+def test_the_rollout_callback_logs_what_the_reconstruction_report_gives_on_its_subset(tiny_models, kind):
+    """Training-time and offline scoring are one path: RolloutEvaluation in ``validate`` logs exactly the report's
+    numbers for the callback's CVT subset, model and seed (the LDM samples with that seed too)."""
+    import lightning as L
+
+    from lightning_pdiff.archive import cvt_subset
+    from lightning_pdiff.callbacks import RolloutEvaluation
+    from lightning_pdiff.cli.reconstruct import GeneratorSource
+    from lightning_pdiff.data import LatentDataModule, PolicyDataModule
+    from lightning_pdiff.models.protocols import PolicySource
+
+    model = load_model(tiny_models[kind]).model
+    assert isinstance(model, PolicySource)
+    data = (PolicyDataModule if kind == "vae" else LatentDataModule)(str(tiny_models["archive"]), batch_size=8)
+    seed = 3
+    # The shape of SETTINGS: 4 policies per compiled chunk, 2 episodes of 50 steps.
+    callback = RolloutEvaluation(every_n_epochs=1, n_regions=4, num_episodes=2, episode_length=50, seed=seed,
+                                 slice_size=4, log_figures=False)
+    trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, callbacks=[callback], enable_progress_bar=False,
+                        enable_model_summary=False, limit_val_batches=1)
+    trainer.validate(model, datamodule=data, verbose=False)
+    computed = callback.last_metrics
+    logged = {k.removeprefix("rollout/"): float(v) for k, v in trainer.callback_metrics.items()
+              if k.startswith("rollout/")}
+
+    archive = load_archive(tiny_models["archive"])
+    subset = archive.select(cvt_subset(archive, 4, seed=0))
+    source = model if kind == "vae" else GeneratorSource(model, None, None)  # the model's own sampling defaults
+    report, _ = reconstruction_report(source, subset, seeds=(seed,), settings=SETTINGS, show_progress=False)
+    offline = report["per_seed"][0]
+
+    expected = {"reward_ratio", "measure_js_divergence", "mean_error_in_measure", "qd_score", "original_qd_score",
+                "qd_ratio", "coverage", "coverage_ratio", "nonfinite_policies"}
+    assert expected <= set(computed) <= set(offline)
+    assert set(logged) == set(computed)
+    for name, value in computed.items():
+        assert value == offline[name], name
+        assert logged[name] == float(np.float32(value)), name
+    assert np.isfinite(list(computed.values())).all()
+    # A later evaluation reuses the originals' rollouts instead of repeating them, and scores the same.
+    again, _ = callback.evaluate(trainer, model)
+    assert again == computed
+
+
+class ToyEvaluator:
+    """Stands in for the Brax evaluator: a policy's "return" is the sum of its parameters, its measures the first
+    two, and it records which policies each call received."""
+
+    chunk_size, measure_dim = 3, 2
+
+    def __init__(self):
+        self.calls = []
+
+    def evaluate(self, params, obs_mean, obs_var, seed=0):
+        import types
+
+        p = params.double().numpy()
+        self.calls.append(p[:, 0].copy())
+        obj = p.sum(1) + seed
+        return types.SimpleNamespace(objectives=obj, measures=p[:, :2], episode_lengths=np.full((len(p), 2), 5),
+                                     nonfinite=~np.isfinite(obj))
+
+
+def test_rollouts_shared_across_ranks_equal_one_process():
+    from lightning_pdiff.evaluation.fidelity import evaluate_policies
+
+    params = torch.arange(20.0).reshape(10, 2)
+    params[4, 1] = float("nan")  # a blown-up policy
+    obs = torch.ones(10, 1)
+    single = evaluate_policies(ToyEvaluator(), params, obs, obs, 7)
+    assert np.isnan(single.objectives[4]) and np.isnan(single.measures[4]).all() and single.nonfinite.sum() == 1
+
+    # Three ranks: each rolls out its share and contributes zeros elsewhere; the all-reduce sums the buffers.
+    buffers, evaluators = [], [ToyEvaluator() for _ in range(3)]
+    for rank, ev in enumerate(evaluators):
+        evaluate_policies(ev, params, obs, obs, 7, rank=rank, world_size=3,
+                          sum_across_ranks=lambda t: buffers.append(t.clone()) or t)
+    total = sum(buffers)
+    shared = evaluate_policies(ToyEvaluator(), params, obs, obs, 7, rank=0, world_size=3,
+                               sum_across_ranks=lambda t: total)
+    for name in ("objectives", "lengths", "measures", "nonfinite"):
+        np.testing.assert_array_equal(getattr(shared, name), getattr(single, name))
+    # Slice j of the chunk size went to rank j % 3, in one call per rank: every policy was rolled out once.
+    firsts = [np.concatenate(ev.calls) for ev in evaluators]
+    np.testing.assert_array_equal(firsts[0], [0, 2, 4, 18])
+    np.testing.assert_array_equal(firsts[1], [6, 8, 10])
+    np.testing.assert_array_equal(firsts[2], [12, 14, 16])
+
+
+def test_text_reconstruct_reports_label_accuracy_beside_the_archives_own(tiny_models, tmp_path, capsys):
+    archive = tiny_models["archive"]
+    labels = tmp_path / "labels.json"
+    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    out = tmp_path / "text"
+    assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["ldm_text"]), "--out", str(out),
+                "--labels", str(labels), "--label-episodes", "2", "--num-steps", "5", "--no-tensorboard", "--quiet",
+                *EVAL_ROLLOUT_ARGS) == 0
+    report = _report(out)
+    for key in ("label_accuracy", "noise_floor_label_accuracy"):
+        assert 0.0 <= report[key] <= 1.0
+        per = report[f"{key}_per_label"]
+        assert sum(v["count"] for v in per.values()) == 30
+        # The overall figure is the count-weighted mean of the per-label ones.
+        assert report[key] == pytest.approx(sum(v["accuracy"] * v["count"] for v in per.values()) / 30)
+    assert report["label_episodes"] == 2
+    assert "label_accuracy" in capsys.readouterr().out
+
+
+def test_label_accuracy_refuses_labels_it_cannot_score_before_any_rollout(tiny_models, tmp_path, capsys):
+    hand = tmp_path / "hand.json"
+    hand.write_text(json.dumps({str(i): "dance the tango" for i in range(30)}))
+    out = tmp_path / "text"
+    assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["ldm_text"]), "--out", str(out),
+                "--labels", str(hand), "--quiet", *EVAL_ROLLOUT_ARGS) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(hand) in err[0] and "never writes" in err[0]
+    assert not (out / "report.json").exists()

@@ -13,14 +13,15 @@ import torch
 from lightning_pdiff.archive import Archive, PolicySpec, save_archive
 from lightning_pdiff.data import PolicyDataModule
 from lightning_pdiff.models.compression import compression_ratio, count_parameters
-from lightning_pdiff.models.vae import PolicyReconstructor, PolicyVAE, VAELoss, VAEModule
+from lightning_pdiff.models.protocols import PolicySource
+from lightning_pdiff.models.vae import PolicyVAE, VAELoss, VAEModule
 from lightning_pdiff.models.vae.loss import policy_actions, sample_states
 from lightning_pdiff.models.vae.torch_model import obs_log_std
 from lightning_pdiff.testing.fixtures import make_archive
 
 TINY = PolicySpec(obs_dim=5, action_dim=2, hidden_sizes=(16, 16))
-#: Small networks for the tiny spec (the test trains in seconds on 2 cores).
-TINY_KW = dict(encoder_channels=8, lr=3e-3)
+#: Small networks for the tiny spec (the test trains in seconds on 2 cores): GHN16, not the default GHN32.
+TINY_KW = dict(encoder_channels=8, lr=3e-3, ghn_hidden=16)
 #: Stated reconstruction quality on the tiny archive's training elites (relative action error).
 MAX_TRAIN_REL_ERROR = 0.15
 
@@ -203,7 +204,8 @@ def trained(tmp_path_factory, one_thread):
     path = save_archive(archive, d / "tiny.safetensors")
     L.seed_everything(0, verbose=False)
     dm = PolicyDataModule(str(path), batch_size=32, val_fraction=0.1)
-    module = VAEModule.from_spec(TINY, normalize=True, **TINY_KW)
+    # The constant rate the stated quality was measured with (the default decays along a cosine).
+    module = VAEModule.from_spec(TINY, normalize=True, lr_schedule="constant", **TINY_KW)
     trainer = quiet_trainer(max_steps=300, limit_val_batches=1, num_sanity_val_steps=0)
     trainer.fit(module, dm)
     return module.eval(), dm, trainer, archive, d
@@ -216,10 +218,10 @@ def test_training_reconstructs_actions_far_better_than_the_mean_policy(trained):
         "obs_mean": torch.from_numpy(archive.obs_mean),
         "obs_var": torch.from_numpy(archive.obs_var),
     }
-    assert isinstance(module, PolicyReconstructor)
+    assert isinstance(module, PolicySource)
     with torch.no_grad():
         decoded = module.reconstruct(batch)
-    for a, b in zip(decoded, module.rollout_policies(batch, seed=0)):  # what the rollout callback evaluates
+    for a, b in zip(decoded, module.make_policies(batch, seed=0)):  # what the rollout callback evaluates
         assert torch.equal(a, b)
     mean_params = batch["params"].mean(0, keepdim=True).expand_as(batch["params"])
     mean_policy = (mean_params, batch["obs_mean"], batch["obs_var"])

@@ -1,65 +1,30 @@
-# Latent diffusion model for ant, conditioned on measures, with the paper's
-# setup: UNet base 64 channels, multipliers [1, 2, 4], one ResBlock per level, a spatial transformer (4 heads,
-# d_cond 256); 600 training steps, cosine schedule, epsilon prediction; DDIM 100 steps, eta 0; AdamW 1e-3,
-# batch 32. Condition dropout 0.1 trains the null condition that classifier-free guidance needs.
+# Latent diffusion model for ant, conditioned on measures, the measured recipe:
+# LatentDiffusionModule's defaults (the paper's UNet size with Fourier features of the measures, the condition also in
+# the time embedding, clean-latent prediction, AdamW 1e-3 decayed along a cosine to 1e-5, DPM-Solver++ in 5 steps),
+# every elite trained on (val_fraction 0), 1000 epochs, rollouts of the 50-region CVT subset with 10 episodes every
+# 250 epochs.
 #   pdiff fit --config conf/ant/ldm.yaml [--config conf/trainer/gpu.yaml]
-# Needs the trained VAE (conf/ant/vae.yaml writes runs/ant/vae/checkpoints/last.ckpt).
+# Needs the trained VAE (conf/ant/vae.yaml writes runs/ant/vae/checkpoints/last.ckpt). The paper's settings:
+# conf/paper/ant/ldm.yaml.
 # Data: make an archive first, e.g.
 #   pdiff archive generate --env ant --out data/ant.safetensors --float16
 # or convert a PPGA/pyribs one: pdiff archive convert SRC data/ant.safetensors --trust-pickle --env ant
+# Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
+# callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
+# <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.ldm.LatentDiffusionModule
   init_args:                 # measure_dim comes from the archive
     vae_checkpoint: runs/ant/vae/checkpoints/last.ckpt
     conditioning: measures
-    model_channels: 64
-    channel_mult: [1, 2, 4]
-    num_res_blocks: 1
-    num_heads: 4
-    d_cond: 256
-    num_train_steps: 600
-    beta_schedule: cosine
-    prediction_type: epsilon
-    cond_dropout: 0.1
-    lr: 1.0e-03
-    num_sampling_steps: 100
-    eta: 0.0
-    guidance_scale: 1.0
 data:
   class_path: lightning_pdiff.data.LatentDataModule
   init_args:
     archive_path: data/ant.safetensors
-    batch_size: 32
-    val_fraction: 0.1
+    val_fraction: 0.0
 trainer:
-  max_epochs: 500
+  max_epochs: 1000
   default_root_dir: runs/ant/ldm
-  logger:
-    class_path: lightning.pytorch.loggers.TensorBoardLogger
-    init_args:
-      save_dir: runs/ant
-      name: ldm
-  callbacks:
-    - class_path: callbacks.RolloutEvaluation
-      init_args:
-        every_n_epochs: 10   # the paper: every 10 epochs
-        n_regions: 50        # CVT subset of 50 elites
-        num_episodes: 50     # 50 episodes per policy; episode length from the archive
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        dirpath: runs/ant/ldm/checkpoints
-        monitor: rollout/mean_error_in_measure
-        mode: min
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_last: false      # last.ckpt comes from the checkpoint below
-        auto_insert_metric_name: false
-        filename: "epoch{epoch:04d}-mem{rollout/mean_error_in_measure:.3f}"
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:              # the latest epoch, also as last.ckpt (resume: --ckpt_path last)
-        dirpath: runs/ant/ldm/checkpoints
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_top_k: 1         # no monitor: keeps the most recent
-        save_last: true
-        auto_insert_metric_name: false
-        filename: "latest-epoch{epoch:04d}"
+rollout:
+  every_n_epochs: 250

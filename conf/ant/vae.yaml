@@ -1,56 +1,28 @@
-# VAE (graph-hypernetwork decoder) for ant, with the paper's hyperparameters:
-# Adam 1e-4, batch 32, gradient clipping 1.0, KL 1e-6, GHN16, latent 4x4x4
-# (per-parameter archive normalisation on, as the paper did for humanoid and ant).
+# VAE (graph-hypernetwork decoder) for ant, the measured recipe: VAEModule's defaults (GHN32 decoder, per-parameter
+# archive normalisation, Adam 1e-3 decayed along a cosine to 1e-5), every elite trained on (val_fraction 0:
+# reconstruction asks for every elite and the CVT subset's rollouts are the validation; val/loss is then on training
+# elites), gradient clipping 1.0, 1000 epochs, rollouts of the 50-region CVT subset with 10 episodes every 50 epochs.
 #   pdiff fit --config conf/ant/vae.yaml [--config conf/trainer/gpu.yaml]
+# The paper's settings: conf/paper/ant/vae.yaml.
 # Data: make an archive first, e.g.
 #   pdiff archive generate --env ant --out data/ant.safetensors --float16
 # or convert a PPGA/pyribs one: pdiff archive convert SRC data/ant.safetensors --trust-pickle --env ant
+# Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
+# callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
+# <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
 seed_everything: 0
 model:
-  class_path: lightning_pdiff.models.vae.VAEModule
-  init_args:                 # obs/action sizes and hidden widths come from the archive
-    latent_shape: [4, 4, 4]
-    ghn_hidden: 16
-    normalize: true
-    kl_coef: 1.0e-06
-    functional_weight: 0.0
-    lr: 1.0e-04
+  class_path: lightning_pdiff.models.vae.VAEModule   # obs/action sizes and hidden widths come from the archive
 data:
   class_path: lightning_pdiff.data.PolicyDataModule
   init_args:
     archive_path: data/ant.safetensors
-    batch_size: 32           # global batch, divided across DDP processes
-    val_fraction: 0.1
+    val_fraction: 0.0
 trainer:
-  max_epochs: 500
+  max_epochs: 1000
   gradient_clip_val: 1.0
-  check_val_every_n_epoch: 1
   default_root_dir: runs/ant/vae
-  logger:
-    class_path: lightning.pytorch.loggers.TensorBoardLogger
-    init_args:
-      save_dir: runs/ant
-      name: vae
-  callbacks:
-    - class_path: callbacks.RolloutEvaluation
-      init_args:
-        every_n_epochs: 10   # the paper: every 10 epochs
-        n_regions: 50        # CVT subset of 50 elites
-        num_episodes: 50     # 50 episodes per policy; episode length from the archive
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        dirpath: runs/ant/vae/checkpoints
-        monitor: rollout/reward_ratio
-        mode: max
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_last: false      # last.ckpt comes from the checkpoint below
-        auto_insert_metric_name: false
-        filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:              # the latest epoch, also as last.ckpt (resume: --ckpt_path last)
-        dirpath: runs/ant/vae/checkpoints
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_top_k: 1         # no monitor: keeps the most recent
-        save_last: true
-        auto_insert_metric_name: false
-        filename: "latest-epoch{epoch:04d}"
+checkpoint:                  # the best epoch by reward ratio (the LDMs: by mean error in measure)
+  monitor: rollout/reward_ratio
+  mode: max
+  filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"

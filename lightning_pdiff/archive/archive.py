@@ -35,6 +35,56 @@ DEFAULT_GRID_DIMS: dict[str, tuple[int, ...]] = {
 }
 
 
+def qd_score(
+    objectives: Any,
+    traj_lengths: Any | None = None,
+    offset_per_step: float | None = None,
+    convention: Literal["ppga", "pyribs"] = "ppga",
+    pyribs_offset: float = 0.0,
+) -> float:
+    """The QD score of a set of elites (one objective per filled cell): the one definition in the package.
+
+    :meth:`Archive.qd_score`, the reconstruction metrics (:func:`lightning_pdiff.evaluation.metrics.qd_score`
+    is this function), the rollout callback and the QD generator all call it.
+
+    Args:
+        objectives: ``(E,)`` elite objectives (array, sequence or CPU tensor).
+        traj_lengths: ``(E,)`` episode lengths behind them (``"ppga"`` with a non-zero offset only).
+        offset_per_step: ``"ppga"``: per-step offset, e.g. ``QD_OFFSETS_PER_STEP[env]``; required.
+        convention: ``"ppga"``: ``sum(objective + offset_per_step * traj_length)``. ``"pyribs"``:
+            ``sum(objective - pyribs_offset)`` (pyribs' ``qd_score_offset``).
+        pyribs_offset: Offset subtracted per elite in the pyribs convention.
+
+    Raises:
+        ValueError: unknown convention, non-finite objectives, or a PPGA score without the offset, or with a
+            non-zero offset but no trajectory lengths.
+    """
+    obj = _float64(objectives)
+    if not np.isfinite(obj).all():
+        raise ValueError("QD score needs finite elite objectives")
+    if convention == "pyribs":
+        return float(np.sum(obj - pyribs_offset))
+    if convention != "ppga":
+        raise ValueError(f"unknown QD-score convention {convention!r} (expected 'ppga' or 'pyribs')")
+    if offset_per_step is None:
+        raise ValueError("PPGA QD score needs offset_per_step (e.g. QD_OFFSETS_PER_STEP[env_name])")
+    if traj_lengths is None:
+        if offset_per_step != 0.0:
+            raise ValueError("PPGA QD score with a non-zero offset needs trajectory lengths")
+        return float(obj.sum())
+    lengths = _float64(traj_lengths)
+    if lengths.shape != obj.shape:
+        raise ValueError(f"traj_lengths {lengths.shape} and objectives {obj.shape} differ in shape")
+    return float(np.sum(obj + offset_per_step * lengths))
+
+
+def _float64(x: Any) -> np.ndarray:
+    """``x`` as a flat float64 array (a torch tensor is detached first; ``archive`` does not import torch)."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64).ravel()
+
+
 class ArchiveError(ValueError):
     """A file or array that cannot be used as an archive. The message names the file and the problem."""
 
@@ -197,7 +247,7 @@ class Archive:
     def qd_score(
         self, convention: Literal["ppga", "pyribs"] = "ppga", offset: float | None = None
     ) -> float:
-        """QD score of the archive.
+        """QD score of the archive (:func:`qd_score` of its elites).
 
         Args:
             convention: ``"ppga"``: ``sum(objective + offset * traj_length)`` with a per-step ``offset``
@@ -205,20 +255,15 @@ class Archive:
                 ``"pyribs"``: ``sum(objective - offset)`` with pyribs' ``qd_score_offset`` (default 0).
             offset: Overrides the default offset for the convention.
         """
-        obj = np.asarray(self.objectives, dtype=np.float64)
         if convention == "pyribs":
-            return float(np.sum(obj - (offset or 0.0)))
-        if convention != "ppga":
-            raise ValueError(f"unknown QD-score convention {convention!r} (expected 'ppga' or 'pyribs')")
-        if offset is None:
+            return qd_score(self.objectives, convention="pyribs", pyribs_offset=offset or 0.0)
+        if offset is None and convention == "ppga":
             if self.env is None or self.env.name not in QD_OFFSETS_PER_STEP:
                 raise ValueError("PPGA QD score needs a per-step offset: pass offset= or record the env name")
             offset = QD_OFFSETS_PER_STEP[self.env.name]
-        if self.traj_lengths is None:
-            if offset != 0.0:
-                raise ValueError(f"{self.source or 'archive'}: PPGA QD score needs trajectory lengths")
-            return float(obj.sum())
-        return float(np.sum(obj + offset * np.asarray(self.traj_lengths, dtype=np.float64)))
+        if self.traj_lengths is None and offset:
+            raise ValueError(f"{self.source or 'archive'}: PPGA QD score needs trajectory lengths")
+        return qd_score(self.objectives, self.traj_lengths, offset, convention=convention)
 
     # ------------------------------------------------------------ selection
     def select(self, indices: Sequence[int] | np.ndarray) -> Archive:

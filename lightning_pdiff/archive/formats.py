@@ -26,7 +26,7 @@ from lightning_pdiff.archive.archive import DEFAULT_GRID_DIMS, Archive, ArchiveE
 from lightning_pdiff.archive.native import is_native, load_archive_native
 from lightning_pdiff.archive.spec import PolicySpec
 
-#: Observation and action sizes of the Brax v1 envs PPGA's archives were made on (REFERENCE section 3).
+#: Observation and action sizes of the Brax v1 envs PPGA's archives were made on.
 PPGA_ENV_DIMS: dict[str, tuple[int, int]] = {
     "walker2d": (17, 6),
     "halfcheetah": (18, 6),

@@ -9,75 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lightning_pdiff.archive import load_archive, save_archive
-from lightning_pdiff.archive.files import check_destination
-
-
-class PositiveInts(argparse.Action):
-    """``nargs="+"`` of positive whole numbers. Such an option takes every value after it, so given before a
-    positional argument (``--grid-dims 25 25 FILE``) it would swallow it: the refusal says where it goes."""
-
-    def __init__(self, option_strings: list[str], dest: str, **kwargs) -> None:
-        super().__init__(option_strings, dest, nargs="+", **kwargs)
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        numbers: list[int] = []
-        for i, value in enumerate(values):
-            try:
-                number = int(value)
-            except ValueError:
-                hint = ""
-                if numbers:
-                    rest = " ".join(values[i:])
-                    hint = (f" ({option_string} takes every value after it: put it after the other arguments, "
-                            f"e.g. {parser.prog} {rest} {option_string} {' '.join(map(str, numbers))})")
-                parser.error(f"{option_string}: {value!r} is not a whole number{hint}")
-            if number <= 0:
-                parser.error(f"{option_string}: {number} is not positive (give positive whole numbers)")
-            numbers.append(number)
-        setattr(namespace, self.dest, numbers)
-
-
-def env_name(value: str) -> str:
-    """An ``--env`` value: one of the registered envs."""
-    from lightning_pdiff.envs import ENV_SPECS
-
-    if value not in ENV_SPECS:
-        raise argparse.ArgumentTypeError(f"unknown env {value!r} (choose one of {', '.join(sorted(ENV_SPECS))})")
-    return value
-
-
-def add_read_options(p: argparse.ArgumentParser) -> None:
-    """Options every command that reads an archive accepts."""
-    p.add_argument("--trust-pickle", action="store_true", help="allow opening pickles (runs code from the file)")
-    p.add_argument("--env", type=env_name, help="env name, for files that do not record it (e.g. PPGA pickles)")
-    p.add_argument("--backend", help="Brax backend the elites were evaluated with, if the file does not say")
-    p.add_argument("--episode-length", type=int, help="episode length, if the file does not say")
-    p.add_argument("--grid-dims", action=PositiveInts, metavar="N",
-                   help="grid cells per measure, if the file does not say (after the file arguments)")
-    p.add_argument("--hidden-sizes", action=PositiveInts, default=[128, 128], metavar="H",
-                   help="policy hidden widths (after the file arguments)")
-    p.add_argument("--drop-nonfinite", action="store_true", help="drop elites with NaN/Inf values instead of failing")
-
-
-def read(args: argparse.Namespace, path: str):
-    return load_archive(
-        path,
-        trust_pickle=args.trust_pickle,
-        env=args.env,
-        backend=args.backend,
-        episode_length=args.episode_length,
-        grid_dims=args.grid_dims,
-        hidden_sizes=tuple(args.hidden_sizes),
-        nonfinite="drop" if args.drop_nonfinite else "raise",
-    )
-
-
-def refuse_existing(path: Path, overwrite: bool) -> None:
-    """Refuse before any work starts: a long run must not end in a refusal, and an existing file is never
-    touched unless ``--overwrite`` says so. A directory, or a folder that cannot be written, is refused too
-    (:func:`~lightning_pdiff.archive.files.check_destination`)."""
-    check_destination(path, overwrite)
+from lightning_pdiff.archive import save_archive
+from lightning_pdiff.archive.files import check_destination, write_atomic
+from lightning_pdiff.cli.options import PositiveInts, add_read_options, env_name, read, refuse_existing
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -158,7 +92,6 @@ def cmd_label(args: argparse.Namespace) -> int:
     import dataclasses
     from collections import Counter
 
-    from lightning_pdiff.archive.files import write_atomic
     from lightning_pdiff.data import save_labels_json
     from lightning_pdiff.qd.labels import label_archive
 

@@ -1,6 +1,6 @@
 """``pdiff evaluate latents``: the latent recall of a measure-conditioned LDM (seconds, no rollouts)::
 
-    pdiff evaluate latents --checkpoint runs/walker2d_cpu/ldm_fourier/checkpoints/last.ckpt
+    pdiff evaluate latents --checkpoint runs/walker2d/ldm/checkpoints/last.ckpt
 """
 
 from __future__ import annotations
@@ -9,8 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from lightning_pdiff.cli.archive import add_read_options
-from lightning_pdiff.cli.reconstruct import add_sampling_options, model_archive
+from lightning_pdiff.cli.options import add_read_options, add_sampling_options, read_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,10 +32,10 @@ def cmd_latents(args: argparse.Namespace) -> int:
     import torch
 
     from lightning_pdiff.evaluation.latents import latent_recall
-    from lightning_pdiff.models.loading import load_generator
+    from lightning_pdiff.models.loading import load_generator, model_archive
 
     loaded = load_generator(args.checkpoint)
-    archive_path, archive = model_archive(args, loaded)
+    archive_path, archive = model_archive(loaded, args.archive, **read_options(args))
     with torch.no_grad():
         report = latent_recall(loaded.model, archive, args.guidance_scale, args.num_steps, args.seed)
     if args.json:

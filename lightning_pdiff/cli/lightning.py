@@ -2,19 +2,39 @@
 
 Any LightningModule / LightningDataModule class path is accepted. The data module's facts (policy spec,
 measure dim) are linked into the model at instantiation, so a config never repeats what the archive already
-says; a model that has no such argument simply does not receive it. Configs use omegaconf interpolation
-(``${...}``) within a file; the resolved config is saved in the log folder as ``config.yaml``.
+says; a model that has no such argument simply does not receive it (nor records it in its checkpoint).
+
+Every fit gets the same callbacks, configured under top-level keys (LightningCLI's "forced callbacks"; their
+defaults are :data:`CALLBACK_DEFAULTS`):
+
+- ``rollout``: :class:`lightning_pdiff.callbacks.RolloutEvaluation` (the CVT subset rolled out every
+  ``rollout.every_n_epochs`` epochs);
+- ``checkpoint``: the best epoch by a rollout metric (``checkpoint.monitor`` / ``checkpoint.mode``);
+- ``last_checkpoint``: the latest epoch, also as ``last.ckpt`` (``--ckpt_path last`` resumes from it).
+
+Both checkpoints are written at the rollout cadence into ``<trainer.default_root_dir>/checkpoints``, and the
+TensorBoard logs go to ``<trainer.default_root_dir>/version_N``: a config names its run folder once
+(``trainer.default_root_dir``) and the rollout cadence once (``rollout.every_n_epochs``). These derived values
+are links, which ``--print_config`` does not print (jsonargparse omits link targets) and which cannot be set
+on their own. ``trainer.callbacks`` (default: a LearningRateMonitor) holds anything else.
+
+Configs use omegaconf interpolation (``${...}``) within a file; the resolved config is saved in the log folder
+as ``config.yaml``.
 """
 
 from __future__ import annotations
 
 import inspect
 import logging
+import os
 from collections.abc import Sequence
 from typing import Any
 
 import lightning as L
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, _get_module_type, _InstantiatorFn
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+
+from lightning_pdiff.callbacks import RolloutEvaluation
 
 #: ``model.init_args.<name>`` receives ``compute(datamodule)`` at instantiation.
 DATA_LINKS = {
@@ -26,32 +46,65 @@ DATA_LINKS = {
     "measure_dim": lambda dm: dm.measure_dim,
 }
 
+#: The forced callbacks: key -> (class, defaults). A config (or ``--rollout.num_episodes 50``) overrides any of them.
+CALLBACK_DEFAULTS: dict[str, tuple[type, dict[str, Any]]] = {
+    "rollout": (RolloutEvaluation, {"every_n_epochs": 50, "n_regions": 50, "num_episodes": 10}),
+    "checkpoint": (ModelCheckpoint, {
+        "monitor": "rollout/mean_error_in_measure", "mode": "min", "save_top_k": 1, "save_last": False,
+        "auto_insert_metric_name": False, "filename": "epoch{epoch:04d}-mem{rollout/mean_error_in_measure:.3f}",
+    }),
+    # No monitor: keeps the most recent epoch. Lightning writes a callback's last.ckpt only when that callback saves,
+    # so the monitored one above would make last.ckpt its best epoch.
+    "last_checkpoint": (ModelCheckpoint, {
+        "monitor": None, "save_top_k": 1, "save_last": True, "auto_insert_metric_name": False,
+        "filename": "latest-epoch{epoch:04d}",
+    }),
+}
 
-class _AcceptedLinksInstantiator(_InstantiatorFn):
-    """Lightning's instantiator, but a link the model class has no argument for is not recorded in its
-    hyperparameters (Lightning records every applied link, and ``--ckpt_path FILE`` would then feed e.g.
-    ``measure_dim`` back to a VAEModule that does not take it)."""
-
-    def __call__(self, class_type: type, *args: Any, applied_instantiation_links: dict, **kwargs: Any) -> Any:
-        params = inspect.signature(class_type.__init__).parameters
-        prefix = f"{self.key}.init_args."
-        kept = {
-            k: v for k, v in applied_instantiation_links.items() if not k.startswith(prefix) or k[len(prefix):] in params
-        }
-        return super().__call__(class_type, *args, applied_instantiation_links=kept, **kwargs)
-
+#: Trainer defaults of every fit (the configs and ``conf/trainer/*.yaml`` override them).
+TRAINER_DEFAULTS: dict[str, Any] = {
+    "log_every_n_steps": 10,
+    "logger": {"class_path": "lightning.pytorch.loggers.TensorBoardLogger"},
+    "callbacks": [{"class_path": "lightning.pytorch.callbacks.LearningRateMonitor",
+                   "init_args": {"logging_interval": "step"}}],
+}
 
 #: ``--ckpt_path`` values Lightning resolves itself (not a file to check).
 SPECIAL_CKPT_PATHS = ("last", "best", "hpc", "registry")
 
 
+def checkpoint_dir(root: str | None) -> str:
+    """``<run folder>/checkpoints`` (``checkpoints`` in the working directory without one, as Lightning does)."""
+    return os.path.join(root, "checkpoints") if root else "checkpoints"
+
+
+def log_parent(root: str | None) -> str:
+    """The logger's ``save_dir``: the run folder's parent, so that logs land in ``<run folder>/version_N``."""
+    return (os.path.dirname(os.path.normpath(root)) or ".") if root else "."
+
+
+def log_name(root: str | None) -> str:
+    """The logger's ``name``: the run folder's own name (Lightning's ``lightning_logs`` without one)."""
+    return os.path.basename(os.path.normpath(root)) if root else "lightning_logs"
+
+
 class PdiffCLI(LightningCLI):
-    """LightningCLI with the data -> model links of this project, and a ``--ckpt_path`` file checked before
-    anything is built (readable with ``weights_only``, no NaN/Inf weights or optimizer states)."""
+    """LightningCLI with the data -> model links and the shared callbacks of this project, and a ``--ckpt_path``
+    file checked before anything is built (readable with ``weights_only``, no NaN/Inf weights or optimizer states)."""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         for name, compute in DATA_LINKS.items():
             parser.link_arguments("data", f"model.init_args.{name}", compute_fn=compute, apply_on="instantiate")
+        defaults: dict[str, Any] = {f"trainer.{k}": v for k, v in TRAINER_DEFAULTS.items()}
+        for key, (cls, values) in CALLBACK_DEFAULTS.items():
+            parser.add_lightning_class_args(cls, key)
+            defaults.update({f"{key}.{k}": v for k, v in values.items()})
+        parser.set_defaults(defaults)
+        for key in ("checkpoint", "last_checkpoint"):
+            parser.link_arguments("rollout.every_n_epochs", f"{key}.every_n_epochs")
+            parser.link_arguments("trainer.default_root_dir", f"{key}.dirpath", compute_fn=checkpoint_dir)
+        parser.link_arguments("trainer.default_root_dir", "trainer.logger.init_args.save_dir", compute_fn=log_parent)
+        parser.link_arguments("trainer.default_root_dir", "trainer.logger.init_args.name", compute_fn=log_name)
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
         super().parse_arguments(parser, args)
@@ -66,18 +119,30 @@ class PdiffCLI(LightningCLI):
             check_checkpoint_finite(ckpt_path, read_checkpoint(ckpt_path, lightning_model=False),
                                     unfitted_ok=REFITTED_BUFFERS)
 
-    def _add_instantiators(self) -> None:
-        # Same as LightningCLI's, with the model's instantiator filtering links (see above).
-        self.parser.add_instantiator(
-            _AcceptedLinksInstantiator(cli=self, key="model"),
-            _get_module_type(self._model_class),
-            subclasses=self.subclass_mode_model,
-        )
-        self.parser.add_instantiator(
-            _InstantiatorFn(cli=self, key="data"),
-            _get_module_type(self._datamodule_class),
-            subclasses=self.subclass_mode_data,
-        )
+    def before_instantiate_classes(self) -> None:
+        # `trainer.enable_checkpointing: false` means no checkpoints, also not the shared ones: Lightning refuses
+        # that flag next to a ModelCheckpoint, so the trainer is built with it and the checkpoints are dropped after.
+        trainer = self._trainer_config()
+        self._checkpointing = trainer.get("enable_checkpointing") is not False
+        if not self._checkpointing:
+            trainer["enable_checkpointing"] = True
+
+    def after_instantiate_classes(self) -> None:
+        # Lightning records every applied data -> model link in the model's hyperparameters, also one the class has
+        # no argument for; `--ckpt_path FILE` would then feed e.g. measure_dim back to a VAEModule. `hparams` is the
+        # mutable set that checkpoints store.
+        accepted = inspect.signature(type(self.model).__init__).parameters
+        for name in DATA_LINKS:
+            if name not in accepted:
+                self.model.hparams.pop(name, None)
+        if not self._checkpointing:
+            self._trainer_config()["enable_checkpointing"] = False  # as given, in the saved config.yaml
+            self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, ModelCheckpoint)]
+        if not self.trainer.loggers:  # `trainer.logger: false`: nothing to monitor the learning rate into
+            self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, LearningRateMonitor)]
+
+    def _trainer_config(self) -> Any:
+        return self.config[self.subcommand].trainer if self.subcommand else self.config.trainer
 
 
 def build_cli(args: Sequence[str] | None = None, run: bool = True, exit_on_error: bool = True) -> LightningCLI:

@@ -13,19 +13,23 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # imported when the command runs: building the `pdiff` parser must not load Lightning
+    from lightning.pytorch import Trainer
+    from lightning.pytorch.cli import LightningCLI
 
 METRICS = ("reward_ratio", "measure_js_divergence", "mean_error_in_measure")
 
 
-def _fit(config: str, extra: list[str]) -> Any:
+def _fit(config: str, extra: list[str]) -> LightningCLI:
     from lightning_pdiff.cli.lightning import build_cli
 
     return build_cli(["fit", "--config", config, *extra], exit_on_error=False)
 
 
-def _rollout_metrics(cli: Any) -> dict[str, float]:
-    from callbacks import RolloutEvaluation
+def _rollout_metrics(cli: LightningCLI) -> dict[str, float]:
+    from lightning_pdiff.callbacks import RolloutEvaluation
 
     for cb in cli.trainer.callbacks:
         if isinstance(cb, RolloutEvaluation):
@@ -33,7 +37,7 @@ def _rollout_metrics(cli: Any) -> dict[str, float]:
     return {}
 
 
-def last_checkpoint(trainer: Any) -> str:
+def last_checkpoint(trainer: Trainer) -> str:
     """The ``last.ckpt`` a fit wrote: the configs keep it in a ModelCheckpoint of its own (Lightning writes
     ``last.ckpt`` only when that callback saves, so a monitored callback's would be its best epoch)."""
     paths = [cb.last_model_path for cb in trainer.checkpoint_callbacks if cb.last_model_path]

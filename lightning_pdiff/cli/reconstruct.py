@@ -13,14 +13,27 @@ import argparse
 import json
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from lightning_pdiff.archive.files import WriteError, write_atomic
-from lightning_pdiff.cli.archive import add_read_options, read, refuse_existing
-from lightning_pdiff.cli.sample import add_text_encoder_option, finite_float
+from lightning_pdiff.cli.options import (
+    add_read_options,
+    add_sampling_options,
+    add_text_encoder_option,
+    read,
+    read_options,
+    refuse_existing,
+)
+
+if TYPE_CHECKING:  # imported when a command runs, not by `pdiff --help`
+    import torch
+
+    from lightning_pdiff.evaluation.fidelity import RolloutSettings, SeedResult
+    from lightning_pdiff.evaluation.rollout_cache import RolloutCache
+    from lightning_pdiff.models.ldm import LatentDiffusionModule
+    from lightning_pdiff.models.protocols import PolicySource
 
 REPORT = "report.json"
 
@@ -43,12 +56,6 @@ def _add_rollout_options(p: argparse.ArgumentParser) -> None:
                    help="roll the archive's own policies out again instead of reading the cache")
 
 
-def add_sampling_options(p: argparse.ArgumentParser) -> None:
-    """The LDM sampling settings a command may override."""
-    p.add_argument("--guidance-scale", type=finite_float, help="classifier-free guidance (default: the model's)")
-    p.add_argument("--num-steps", type=int, help="DDIM steps (default: the model's)")
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reconstruct",
@@ -59,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True, type=Path, help="a VAE or LDM checkpoint from pdiff fit")
     p.add_argument("--archive", help="archive to reconstruct (default: the one the model was trained on)")
     p.add_argument("--labels", type=Path, help="labels JSON {elite index: label} for a text model")
+    p.add_argument("--label-episodes", type=int, default=4,
+                   help="text models: episodes per policy for the label accuracy (each generated policy's behaviour "
+                   "labelled with the thresholds `pdiff archive label` wrote beside --labels); 0 skips it")
     add_text_encoder_option(p)
     add_sampling_options(p)
     _add_rollout_options(p)
@@ -83,46 +93,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ---------------------------------------------------------------------------------------------- sources
 class GeneratorSource:
-    """A diffusion model's ``rollout_policies`` with chosen sampling settings (the report calls it with a seed)."""
+    """A diffusion model's ``make_policies`` with chosen sampling settings (a
+    :class:`~lightning_pdiff.models.protocols.PolicySource`; the report calls it with a seed)."""
 
-    def __init__(self, model: Any, guidance_scale: float | None, num_steps: int | None) -> None:
+    def __init__(self, model: LatentDiffusionModule, guidance_scale: float | None, num_steps: int | None) -> None:
         self.model, self.guidance_scale, self.num_steps = model, guidance_scale, num_steps
 
-    def rollout_policies(self, elites: Mapping[str, Any], seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return self.model.rollout_policies(elites, seed, self.guidance_scale, self.num_steps)
-
-
-def model_compression(loaded: Any, archive: Any) -> dict[str, Any]:
-    """Compression ratio (archive parameters / parameters needed to produce policies), as the paper counts it:
-    decoder for a VAE, decoder plus diffusion network and conditioner for an LDM."""
-    from lightning_pdiff.models.compression import compression_ratio, count_parameters
-
-    model = loaded.model
-    decoder = count_parameters(model.vae.decoder)
-    if loaded.kind == "vae":
-        c = compression_ratio(decoder, len(archive), archive.spec)
-        return {"compression_ratio": c.ratio, "model_parameters": c.model_params, "archive_parameters": c.archive_params}
-    diffusion = count_parameters(model.diffusion)
-    c = compression_ratio(decoder, len(archive), archive.spec, diffusion_params=diffusion)
-    out = {"compression_ratio": c.ratio, "model_parameters": c.model_params, "archive_parameters": c.archive_params}
-    if loaded.conditioning == "text":
-        text = count_parameters(model.conditioner.encoder)
-        out["compression_ratio_without_text_encoder"] = compression_ratio(
-            decoder, len(archive), archive.spec, diffusion_params=diffusion - text
-        ).ratio
-    return out
+    def make_policies(self, elites: Mapping[str, Any], seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.model.make_policies(elites, seed, self.guidance_scale, self.num_steps)
 
 
 # ---------------------------------------------------------------------------------------------- output
-def _write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
-    """Write ``data`` as JSON through a temporary file (the usual permissions; a failed write replaces nothing).
-
-    Raises:
-        WriteError: the file cannot be written.
-    """
-    write_atomic(path, json.dumps(data, indent=2, default=_json_default) + "\n")
-
-
 def _json_default(x: Any) -> Any:
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
@@ -131,7 +112,7 @@ def _json_default(x: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def write_outputs(out: Path, report: dict[str, Any], results: list[Any], name: str, tensorboard: bool) -> None:
+def write_outputs(out: Path, report: dict[str, Any], results: list[SeedResult], name: str, tensorboard: bool) -> None:
     """``report.json``, ``cdf.png``, ``heatmaps.png`` and (optionally) TensorBoard events under ``out``."""
     from lightning_pdiff.evaluation.fidelity import report_figures
     from lightning_pdiff.evaluation.plots import save_figure
@@ -155,10 +136,10 @@ def write_outputs(out: Path, report: dict[str, Any], results: list[Any], name: s
                     writer.add_scalar(f"reconstruct/{key}", value, 0)
             for fig_name, fig in figures.items():
                 writer.add_figure(f"reconstruct/{fig_name}", fig, 0)
-    _write_json_atomic(out / REPORT, report)
+    write_atomic(out / REPORT, json.dumps(report, indent=2, default=_json_default) + "\n")
 
 
-def _settings(args: argparse.Namespace) -> Any:
+def _settings(args: argparse.Namespace) -> RolloutSettings:
     from lightning_pdiff.evaluation.fidelity import RolloutSettings
 
     if args.episodes <= 0:
@@ -166,7 +147,7 @@ def _settings(args: argparse.Namespace) -> Any:
     return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size)
 
 
-def _cache(args: argparse.Namespace) -> Any:
+def _cache(args: argparse.Namespace) -> RolloutCache | None:
     from lightning_pdiff.evaluation.rollout_cache import RolloutCache, default_cache_dir
 
     return None if args.no_rollout_cache else RolloutCache(args.rollout_cache or default_cache_dir())
@@ -174,7 +155,8 @@ def _cache(args: argparse.Namespace) -> Any:
 
 def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
     keys = ("qd_ratio", "coverage_ratio", "reward_ratio", "mean_error_in_measure", "measure_js_divergence",
-            "noise_floor_qd_ratio", "noise_floor_coverage_ratio", "compression_ratio")
+            "noise_floor_qd_ratio", "noise_floor_coverage_ratio", "compression_ratio", "label_accuracy",
+            "noise_floor_label_accuracy")
     width = max(map(len, keys))
     for k in keys:
         if k in report:
@@ -185,41 +167,32 @@ def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- commands
-def model_archive(args: argparse.Namespace, loaded: Any) -> tuple[str, Any]:
-    """``(path, archive)``: ``--archive``, else the archive the checkpoint was trained on, checked to hold the
-    model's policies."""
-    archive_path = args.archive or loaded.training_archive()
-    archive = read(args, archive_path)
-    spec = loaded.model.policy_spec
-    if spec != archive.spec:
-        raise ValueError(
-            f"{archive_path}: its policies ({archive.spec.describe()}) differ from the model's "
-            f"({spec.describe()}) in {args.checkpoint}"
-        )
-    return archive_path, archive
-
-
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from lightning_pdiff.data.datamodules import load_labels_json
     from lightning_pdiff.evaluation.fidelity import reconstruction_report
-    from lightning_pdiff.models.loading import load_model
+    from lightning_pdiff.models.compression import model_compression
+    from lightning_pdiff.models.loading import check_conditions, load_model, model_archive
 
     refuse_existing(args.out / REPORT, args.overwrite)
     settings = _settings(args)
     loaded = load_model(args.checkpoint, text_encoder=args.text_encoder)
-    archive_path, archive = model_archive(args, loaded)
+    archive_path, archive = model_archive(loaded, args.archive, **read_options(args))
     model = loaded.model
     if args.labels is not None:
         archive.labels = load_labels_json(args.labels, len(archive))
+    check_conditions(loaded, archive, archive_path)
+    thresholds = None
+    if loaded.conditioning == "text" and args.label_episodes > 0 and args.labels is not None:
+        from lightning_pdiff.evaluation.label_accuracy import check_scorable
+        from lightning_pdiff.qd.labels import read_thresholds, thresholds_path
+
+        # Before any rollout: fail early.
+        if args.label_episodes < 0:
+            raise ValueError(f"--label-episodes must be >= 0, got {args.label_episodes}")
+        check_scorable(archive.env.name, archive.labels, str(args.labels))
+        thresholds = read_thresholds(thresholds_path(args.labels))
     if loaded.kind == "ldm":
-        if loaded.conditioning == "text" and archive.labels is None:
-            raise ValueError(f"{archive_path}: has no labels for the text model {args.checkpoint}; pass --labels")
-        if loaded.conditioning == "measures" and archive.measure_dim != model.hparams.measure_dim:
-            raise ValueError(
-                f"{archive_path}: has {archive.measure_dim} measures, the model {args.checkpoint} "
-                f"{model.hparams.measure_dim}"
-            )
-        source: Any = GeneratorSource(model, args.guidance_scale, args.num_steps)
+        source: PolicySource = GeneratorSource(model, args.guidance_scale, args.num_steps)
         name = f"LDM ({loaded.conditioning})"
     else:
         source, name = model, "VAE reconstruction"
@@ -230,9 +203,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "archive": str(archive_path),
         "guidance_scale": args.guidance_scale if loaded.kind == "ldm" else None,
         "num_steps": args.num_steps if loaded.kind == "ldm" else None,
-        **model_compression(loaded, archive),
+        **model_compression(model, len(archive), archive.spec),
     }
     report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
+    if thresholds is not None:
+        from lightning_pdiff.evaluation.fidelity import source_policies
+        from lightning_pdiff.evaluation.label_accuracy import label_accuracy
+
+        seed = args.seeds[0]
+        policies = source_policies(source, archive, seed, settings.generate_batch)
+        report.update(label_accuracy(archive, archive.labels, thresholds, policies, args.label_episodes, seed=seed))
     write_outputs(args.out, report, results, name, not args.no_tensorboard)
     _print_summary(args.out, report)
     return 0
@@ -241,12 +221,14 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 def cmd_baseline(args: argparse.Namespace) -> int:
     from lightning_pdiff.evaluation.baselines import PCABaseline
     from lightning_pdiff.evaluation.fidelity import reconstruction_report
+    from lightning_pdiff.models.compression import Compression
 
     refuse_existing(args.out / REPORT, args.overwrite)
     settings = _settings(args)
     archive = read(args, args.archive)
     pca = PCABaseline(archive, args.components, include_normalizer=not args.keep_normalizer)
     stored = pca.stored_numbers(len(archive))
+    archive_params = len(archive) * archive.spec.num_params
     extra = {
         "model": f"pca{args.components}",
         "archive": str(args.archive),
@@ -254,9 +236,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
         "explained_variance_ratio": pca.explained_variance_ratio,
         "normalizer_encoded": not args.keep_normalizer,
         # Unlike a generative model, PCA needs every elite's code as well as its basis.
-        "compression_ratio": len(archive) * archive.spec.num_params / stored,
-        "model_parameters": stored,
-        "archive_parameters": len(archive) * archive.spec.num_params,
+        **Compression(stored, archive_params, archive_params / stored).report(),
     }
     report, results = reconstruction_report(pca, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
     write_outputs(args.out, report, results, f"PCA-{args.components}", not args.no_tensorboard)

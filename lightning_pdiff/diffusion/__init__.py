@@ -1,4 +1,5 @@
-"""Noise schedules and samplers (DDPM, DDIM) for the latent diffusion model; see :mod:`.schedulers`."""
+"""Noise schedules and samplers (DDPM, DDIM, DPM-Solver++(2M)) for the latent diffusion model; see
+:mod:`.schedulers`."""
 
 from lightning_pdiff.diffusion.schedulers import (
     BetaSchedule,

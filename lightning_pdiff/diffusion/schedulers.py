@@ -1,4 +1,5 @@
-"""Noise schedules and samplers for latent diffusion: DDPM training noise, DDPM and DDIM sampling.
+"""Noise schedules and samplers for latent diffusion: DDPM training noise; DDPM, DDIM and DPM-Solver++(2M)
+sampling.
 
 Each scheduler is a standalone object whose schedule tensors are built in ``__init__`` from its own arguments, so
 changing the schedule in a config changes the model (the research code computed them at import time). Timesteps
@@ -6,7 +7,7 @@ are 0-based: ``t = 0`` is the least noisy step and ``t = num_train_steps - 1`` t
 ``alphas_cumprod[t] = prod_{i <= t} (1 - betas[i])``.
 
 The samplers share one interface (``set_timesteps``, then ``step`` once per timestep, noisiest first), so
-:func:`sample_loop` runs either of them over any denoiser.
+:func:`sample_loop` runs any of them over any denoiser.
 """
 
 from __future__ import annotations

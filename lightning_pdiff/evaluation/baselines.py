@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from lightning_pdiff.archive import Archive
+from lightning_pdiff.models.protocols import Policies
 
 #: Floor on normaliser variances before their logarithm.
 VAR_FLOOR = 1e-8
@@ -105,10 +106,9 @@ class PCABaseline:
         return x[:, :p], x[:, p : p + o], np.exp(x[:, p + o : p + 2 * o])
 
     @torch.no_grad()
-    def rollout_policies(
-        self, elites: Mapping[str, Any], seed: int = 0
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Reconstruction of each elite from its projection (``seed`` unused: deterministic)."""
+    def make_policies(self, elites: Mapping[str, Any], seed: int = 0) -> Policies:
+        """:class:`~lightning_pdiff.models.protocols.PolicySource`: each elite reconstructed from its projection
+        (``seed`` unused: deterministic)."""
         params, mean, var = (elites[k].cpu().numpy() for k in ("params", "obs_mean", "obs_var"))
         rec_p, rec_m, rec_v = self.decode(self.encode(params, mean, var))
         if rec_m is None:

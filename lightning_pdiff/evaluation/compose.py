@@ -1,6 +1,6 @@
 """Sequential behaviour composition: one episode, a newly generated policy for a new condition every segment.
 
-The paper's protocol (REFERENCE section 6): an episode of ``segments x segment_length`` steps (4 x 250); at the
+The paper's protocol: an episode of ``segments x segment_length`` steps (4 x 250); at the
 start of each segment the env switches to a policy generated for a freshly drawn condition, without resetting
 the Brax state, so each policy has to take over the gait its predecessor left behind. An episode succeeds when
 the robot stays alive (no ``done``) for at least ``success_fraction`` of its steps (80%). A trial runs
@@ -37,8 +37,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -59,6 +59,14 @@ from lightning_pdiff.evaluation.evaluator import (
 )
 from lightning_pdiff.evaluation.metrics import mean_error_in_measure
 from lightning_pdiff.models.protocols import PolicyGenerator
+
+if TYPE_CHECKING:
+    import torch
+    from matplotlib.axes import Axes
+
+    from lightning_pdiff.archive import Archive
+    from lightning_pdiff.models.loading import LoadedModel
+    from lightning_pdiff.models.protocols import GeneratedPolicies
 
 log = logging.getLogger(__name__)
 
@@ -220,7 +228,7 @@ class CompositionEvaluator:
         return self.segments * self.segment_length
 
     def compile(self) -> None:
-        """Compile now (otherwise the first :meth:`evaluate` does); 20-90 s on CPU, once per shape."""
+        """Compile now (otherwise the first :meth:`evaluate` does); once per shape."""
         _compiled_composed_rollout(self._key)
 
     def evaluate(self, params: ArrayLike, obs_mean: ArrayLike, obs_var: ArrayLike,
@@ -357,7 +365,7 @@ class ArchiveBaseline:
         archive: The archive (its parameters, normalisers, measures and, for text, labels).
     """
 
-    def __init__(self, archive: Any) -> None:
+    def __init__(self, archive: Archive) -> None:
         self.archive = archive
         self._measures = np.asarray(archive.measures, dtype=np.float64)
         self._by_label: dict[str, np.ndarray] = {}
@@ -383,8 +391,9 @@ class ArchiveBaseline:
             rows.append(rng.choice(self._by_label[text]))
         return np.asarray(rows, dtype=np.int64)
 
-    def generate(self, measures: Any = None, texts: Sequence[str] | None = None, guidance_scale: float | None = None,
-                 num_steps: int | None = None, seed: int | None = 0) -> Any:
+    def generate(self, measures: np.ndarray | torch.Tensor | None = None, texts: Sequence[str] | None = None,
+                 guidance_scale: float | None = None, num_steps: int | None = None,
+                 seed: int | None = 0) -> GeneratedPolicies:
         import torch
 
         from lightning_pdiff.models.protocols import GeneratedPolicies
@@ -556,8 +565,128 @@ def run_composition(model: PolicyGenerator, evaluator: CompositionEvaluator, poo
     )
 
 
+# -------------------------------------------------------------------------------------------------- report
+def condition_pool(archive: Archive, loaded: LoadedModel, protocol: Protocol = "archive",
+                   label_filter: str | None = None, label_exclude: str | None = None) -> ConditionPool:
+    """The conditions composition draws for ``loaded``'s model from ``archive``: its distinct labels (optionally
+    filtered) for a text model, its elites' measures for a measure model.
+
+    Raises:
+        ValueError: a label filter for a measure model, no label left, or another number of measures.
+    """
+    if loaded.conditioning == "text":
+        labels = label_pool(archive.labels, label_filter, label_exclude)
+        return ConditionPool("text", labels=labels, protocol=protocol)
+    if label_filter is not None or label_exclude is not None:
+        raise ValueError(f"{loaded.path}: is conditioned on measures; --label-filter/--label-exclude need a text model")
+    expected = int(loaded.model.hparams.measure_dim)
+    if archive.measure_dim != expected:
+        where = archive.source or "archive"
+        raise ValueError(f"{where}: has {archive.measure_dim} measures but {loaded.path} was trained on {expected}")
+    return ConditionPool("measures", measures=archive.measures, protocol=protocol, ranges=archive.grid.ranges)
+
+
+def composition_env(archive: Archive, env: str | None = None, backend: str | None = None) -> tuple[str, str]:
+    """``(env, backend)`` the episodes run in: the arguments where given, else what the archive records.
+
+    Raises:
+        ValueError: no env given or recorded, or an unknown one.
+    """
+    from lightning_pdiff.envs.locomotion import ENV_SPECS
+
+    info = archive.env
+    env = env or (info.name if info is not None else None)
+    if env is None:
+        raise ValueError(f"{archive.source or 'archive'}: does not record its env; pass --env")
+    if env not in ENV_SPECS:
+        raise ValueError(f"unknown env {env!r}; known: {sorted(ENV_SPECS)}")
+    return env, backend or (info.backend if info is not None else "spring")
+
+
+def _finite(x: float | None) -> float | None:
+    """JSON has no NaN: missing or non-finite values become ``null``."""
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _rates(result: CompositionResult) -> dict[str, Any]:
+    """Success rate (mean, std and per trial) and mean episode length per trial of one composition run."""
+    per_trial = result.success_rate_per_trial
+    return {
+        "success_rate": float(per_trial.mean()),
+        "success_rate_std": float(per_trial.std()),
+        "success_rate_per_trial": [float(x) for x in per_trial],
+        "mean_length_per_trial": [float(x) for x in result.mean_length_per_trial],
+    }
+
+
+def _conditions_text(pool: ConditionPool) -> str:
+    if pool.protocol == "paper":
+        return ("one sequence per trial, uniform in the measure box" if pool.conditioning == "measures" else
+                "one sequence of distinct labels per trial")
+    return "archive elite measures" if pool.conditioning == "measures" else "archive distinct labels"
+
+
+def composition_report(result: CompositionResult, pool: ConditionPool, loaded: LoadedModel, *, archive: str,
+                       env: str, backend: str, envs_per_trial: int, seed: int,
+                       guidance_scale: float | None = None, num_steps: int | None = None,
+                       label_filter: str | None = None, label_exclude: str | None = None, plot: str | None = None,
+                       elapsed: Mapping[str, float] | None = None) -> dict[str, Any]:
+    """A composition run as JSON-ready values: the results, then what defines them (model, archive, settings;
+    ``None`` sampling settings are reported as the model's defaults they stand for). ``elapsed`` holds the
+    ``compile`` and ``run`` seconds."""
+    hp = loaded.model.hparams
+    mem_per_segment = result.mem_per_segment()
+    elapsed = elapsed or {}
+    return {
+        "protocol": result.protocol,
+        **_rates(result),
+        "num_trials": result.num_trials,
+        "envs_per_trial": int(envs_per_trial),
+        "segments": result.segments,
+        "segment_length": result.segment_length,
+        "episode_length": result.episode_length,
+        "success_fraction": result.success_fraction,
+        "success_steps": result.success_steps,
+        "mean_episode_length": float(result.episode_lengths.mean()),
+        "mean_return": _finite(result.mean_return),
+        "reached_per_segment": [float(x) for x in result.reached_per_segment],
+        "nonfinite_episodes": int(result.nonfinite.sum()),
+        "mean_error_in_measure": _finite(result.mem()),
+        "mean_error_in_measure_per_segment": None if mem_per_segment is None else [_finite(x) for x in mem_per_segment],
+        "conditioning": result.conditioning,
+        "conditions": _conditions_text(pool),
+        "num_conditions": len(pool),
+        "labels": pool.labels,
+        "label_filter": label_filter,
+        "label_exclude": label_exclude,
+        "checkpoint": str(loaded.path),
+        "checkpoint_epoch": loaded.epoch,
+        "archive": str(archive),
+        "env": env,
+        "backend": backend,
+        "deterministic_actions": True,
+        "seed": int(seed),
+        "guidance_scale": float(hp.guidance_scale if guidance_scale is None else guidance_scale),
+        "num_steps": int(hp.num_sampling_steps if num_steps is None else num_steps),
+        "plot": plot,
+        "compile_s": round(elapsed.get("compile", 0.0), 2),
+        "run_s": round(elapsed.get("run", 0.0), 2),
+    }
+
+
+def baseline_report(baseline: CompositionResult, pool: ConditionPool) -> dict[str, Any]:
+    """The archive baseline's run (:class:`ArchiveBaseline`), as reported beside the model's."""
+    return {
+        **_rates(baseline),
+        "mean_episode_length": float(baseline.episode_lengths.mean()),
+        "reached_per_segment": [float(x) for x in baseline.reached_per_segment],
+        "mean_error_in_measure": _finite(baseline.mem()),
+        "answers": "nearest elite in measure space" if pool.conditioning == "measures" else "an elite with the label",
+    }
+
+
 # ---------------------------------------------------------------------------------------------------- plot
-def _draw_env_panel(ax: Any, result: CompositionResult, trial: int, env: int,
+def _draw_env_panel(ax: Axes, result: CompositionResult, trial: int, env: int,
                     measure_names: Sequence[str]) -> None:
     """Requested (dashed) and achieved (solid) per-segment measures of one episode against time."""
     seg_len = result.segment_length
@@ -588,7 +717,7 @@ def _draw_env_panel(ax: Any, result: CompositionResult, trial: int, env: int,
     ax.set_xlabel("step")
 
 
-def _draw_summary_panel(ax: Any, result: CompositionResult) -> None:
+def _draw_summary_panel(ax: Axes, result: CompositionResult) -> None:
     """Share of episodes alive at each segment's start and, for measure models, MEM per segment."""
     s = np.arange(result.segments)
     ax.plot(s, result.reached_per_segment, marker="o", label="alive at segment start")

@@ -12,14 +12,18 @@ them, an LDM generates from their measures or labels, a baseline projects them) 
 
 Per-seed values and their mean and standard deviation go into one JSON-ready dict; figures (objective CDF and
 side-by-side heatmaps of the first seed) are built by :func:`report_figures`.
+
+Steps 1, 2 and 4 are :func:`rollout_and_score`, the one scoring path of the package: the training callback
+(``lightning_pdiff.callbacks.RolloutEvaluation``) calls it on the archive's CVT subset every few epochs, sharing the
+rollouts out across DDP ranks (:func:`evaluate_policies`), so what it logs equals this report on that subset.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
-from typing import Any, Protocol
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,19 +38,14 @@ from lightning_pdiff.evaluation.reconstruction import (
     reconstruct_archive,
 )
 from lightning_pdiff.evaluation.rollout_cache import RolloutCache, rollout_key
+from lightning_pdiff.models.protocols import Policies, PolicySource
 
 #: Added to a seed to get the noise floor's reset keys (disjoint from every seed's own keys for small seeds).
 NOISE_FLOOR_SEED_OFFSET = 1_000_003
 
 
-class ReconstructionSource(Protocol):
-    """Turns elites (a batch in the DataModules' format) into policies ``(params, obs_mean, obs_var)``.
-
-    The VAE, the LDM and the baselines all have this method (it is what the rollout callback calls too).
-    """
-
-    def rollout_policies(self, elites: Mapping[str, Any], seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        ...
+#: The old name of :class:`~lightning_pdiff.models.protocols.PolicySource`, kept for imports.
+ReconstructionSource = PolicySource
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,12 +69,40 @@ class RolloutSettings:
 
 @dataclasses.dataclass
 class Rollouts:
-    """Per-policy results of one evaluation pass: mean objective, mean episode length, measures, non-finite flag."""
+    """Per-policy results of one evaluation pass: mean objective, mean episode length, measures, non-finite flag
+    (a non-finite policy has NaN objective and measures)."""
 
     objectives: np.ndarray
     lengths: np.ndarray
     measures: np.ndarray
     nonfinite: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.objectives)
+
+    def split(self, n: int) -> tuple[Rollouts, Rollouts]:
+        """The first ``n`` policies' results and the rest's."""
+        fields = [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return Rollouts(*(a[:n] for a in fields)), Rollouts(*(a[n:] for a in fields))
+
+
+@dataclasses.dataclass
+class Scored:
+    """A source's policies for a set of elites, rolled out next to the originals with the same keys, and scored.
+
+    Attributes:
+        metrics: :func:`score_rollouts`' metrics.
+        original: The re-evaluated originals inserted into an empty archive of the grid.
+        generated: The source's policies inserted the same way.
+        original_rollouts: Per-policy results of the originals, in elite order.
+        generated_rollouts: Per-policy results of the source's policies, in elite order.
+    """
+
+    metrics: dict[str, float]
+    original: ReconstructionResult
+    generated: ReconstructionResult
+    original_rollouts: Rollouts
+    generated_rollouts: Rollouts
 
 
 @dataclasses.dataclass
@@ -105,17 +132,47 @@ def make_evaluator(archive: Archive, settings: RolloutSettings) -> Any:
 
 
 def evaluate_policies(
-    evaluator: Any, params: torch.Tensor, obs_mean: torch.Tensor, obs_var: torch.Tensor, seed: int
+    evaluator: Any, params: torch.Tensor, obs_mean: torch.Tensor, obs_var: torch.Tensor, seed: int, *,
+    rank: int = 0, world_size: int = 1, sum_across_ranks: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> Rollouts:
-    """Roll every policy out with the same ``seed``'s reset keys; non-finite results become NaN."""
-    res = evaluator.evaluate(params.float().contiguous(), obs_mean.float().contiguous(),
-                             obs_var.float().contiguous(), seed=seed)
-    obj = np.asarray(res.objectives, np.float64).copy()
-    meas = np.asarray(res.measures, np.float64).copy()
-    bad = np.asarray(res.nonfinite, bool) | ~np.isfinite(obj) | ~np.isfinite(meas).all(1)
-    obj[bad] = np.nan
-    meas[bad] = np.nan
-    return Rollouts(obj, np.asarray(res.episode_lengths, np.float64).mean(1), meas, bad)
+    """Roll every policy out with the same ``seed``'s reset keys; non-finite results become NaN.
+
+    Across ``world_size`` processes, the policies are cut into slices of the evaluator's compiled chunk size;
+    slice ``j`` is rolled out by rank ``j % world_size``, every other rank contributes zeros, and
+    ``sum_across_ranks`` (an all-reduce sum every rank calls once) gives every rank all results. Each policy sits
+    at the same position of the same compiled chunk whatever the number of processes, so the results equal a
+    single-process run bit for bit.
+    """
+    n = int(params.shape[0])
+    if world_size > 1 and sum_across_ranks is None:
+        raise ValueError("rolling out across ranks needs sum_across_ranks")
+    c = int(evaluator.chunk_size)
+    rows = np.arange(n) if world_size == 1 else np.concatenate(
+        [np.arange(s, min(s + c, n)) for j, s in enumerate(range(0, n, c)) if j % world_size == rank] or [[]]
+    ).astype(np.int64)
+    # Columns: objective, mean length, nonfinite flag, measures (a buffer that can be summed across ranks).
+    out = torch.zeros(n, 3 + evaluator.measure_dim, dtype=torch.float64)
+    if len(rows):
+        # This rank's slices in one call: each starts at a multiple of the chunk size, so chunks line up.
+        idx = torch.from_numpy(rows)
+        res = evaluator.evaluate(params[idx].float().contiguous(), obs_mean[idx].float().contiguous(),
+                                 obs_var[idx].float().contiguous(), seed=seed)
+        obj = np.asarray(res.objectives, np.float64)
+        meas = np.asarray(res.measures, np.float64)
+        bad = np.asarray(res.nonfinite, bool) | ~np.isfinite(obj) | ~np.isfinite(meas).all(1)
+        out[idx, 0] = torch.from_numpy(obj)
+        out[idx, 1] = torch.from_numpy(np.asarray(res.episode_lengths, np.float64).mean(1))
+        out[idx, 2] = torch.from_numpy(bad.astype(np.float64))
+        out[idx, 3:] = torch.from_numpy(meas)
+    # NaN (a blown-up policy) would poison the sum: a finite placeholder goes through, the flag carries the fact.
+    out = torch.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+    if world_size > 1:
+        out = sum_across_ranks(out).cpu().to(torch.float64)
+    arr = out.numpy().copy()
+    bad = arr[:, 2] > 0
+    arr[bad, 0] = np.nan
+    arr[bad, 3:] = np.nan
+    return Rollouts(arr[:, 0], arr[:, 1], arr[:, 3:], bad)
 
 
 def archive_policies(archive: Archive) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -139,13 +196,14 @@ def cached_rollouts(
 
 
 def source_policies(
-    source: ReconstructionSource, archive: Archive, seed: int, batch_size: int = 512
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The source's policy for every elite of ``archive``, in archive order."""
+    source: PolicySource, archive: Archive, seed: int, batch_size: int = 512, device: torch.device | str = "cpu"
+) -> Policies:
+    """The source's policy for every elite of ``archive``, in archive order, on the CPU (the elites are handed to
+    the source on ``device``)."""
     parts = []
     for s in range(0, len(archive), batch_size):
         rows = np.arange(s, min(s + batch_size, len(archive)))
-        params, mean, var = source.rollout_policies(elite_batch(archive, rows), seed=seed)
+        params, mean, var = source.make_policies(elite_batch(archive, rows, device), seed=seed)
         parts.append((params.detach().cpu().float(), mean.detach().cpu().float(), var.detach().cpu().float()))
     params, mean, var = (torch.cat(p) for p in zip(*parts))
     if params.shape != (len(archive), archive.spec.num_params):
@@ -163,39 +221,74 @@ def _reconstruct(archive: Archive, r: Rollouts) -> ReconstructionResult:
     )
 
 
-def _seed_metrics(
-    original: ReconstructionResult, generated: ReconstructionResult, noise: ReconstructionResult,
-    orig: Rollouts, gen: Rollouts, noisy: Rollouts,
-) -> dict[str, float]:
-    cmp, floor = compare_reconstructions(generated, original), compare_reconstructions(noise, original)
+def _qd(r: ReconstructionResult) -> float:
+    return float(r.qd_score_ppga if r.qd_score_ppga is not None else r.qd_score_pyribs)
 
-    def qd(r: ReconstructionResult) -> float:
-        return float(r.qd_score_ppga if r.qd_score_ppga is not None else r.qd_score_pyribs)
 
-    def qd_ratio(c: Any) -> float:
-        return float(c.qd_ratio_ppga if c.qd_ratio_ppga is not None else c.qd_ratio_pyribs)
+def _qd_ratio(c: Any) -> float:
+    return float(c.qd_ratio_ppga if c.qd_ratio_ppga is not None else c.qd_ratio_pyribs)
 
-    return {
-        "qd_score": qd(generated),
+
+def score_rollouts(archive: Archive, orig: Rollouts, gen: Rollouts) -> Scored:
+    """Score a source's rollouts against the originals' (same elites of ``archive``, same keys).
+
+    Both sets are inserted into an empty archive of ``archive``'s grid (best per cell; PPGA QD score with the
+    env's offset). Metrics: ``qd_score``, ``coverage``, ``original_qd_score``, ``original_coverage``,
+    ``qd_ratio`` (PPGA convention where known), ``qd_ratio_pyribs``, ``coverage_ratio``, ``reward_ratio`` (a
+    non-finite policy earns 0), ``mean_error_in_measure`` (to the elites' recorded measures),
+    ``original_mean_error_in_measure``, ``measure_js_divergence`` and ``nonfinite_policies``.
+    """
+    original, generated = _reconstruct(archive, orig), _reconstruct(archive, gen)
+    cmp = compare_reconstructions(generated, original)
+    metrics = {
+        "qd_score": _qd(generated),
         "coverage": generated.coverage,
-        "original_qd_score": qd(original),
+        "original_qd_score": _qd(original),
         "original_coverage": original.coverage,
-        "qd_ratio": qd_ratio(cmp),
+        "qd_ratio": _qd_ratio(cmp),
         "qd_ratio_pyribs": float(cmp.qd_ratio_pyribs),
         "coverage_ratio": cmp.coverage_ratio,
         "reward_ratio": reward_ratio(gen.objectives, orig.objectives),
         "mean_error_in_measure": float(generated.mem) if generated.mem is not None else math.nan,
         "original_mean_error_in_measure": float(original.mem) if original.mem is not None else math.nan,
         "measure_js_divergence": measure_js_divergence(gen.measures, orig.measures),
-        "noise_floor_qd_ratio": qd_ratio(floor),
-        "noise_floor_coverage_ratio": floor.coverage_ratio,
-        "noise_floor_reward_ratio": reward_ratio(noisy.objectives, orig.objectives),
         "nonfinite_policies": float(gen.nonfinite.sum()),
     }
+    return Scored(metrics, original, generated, orig, gen)
+
+
+def rollout_and_score(
+    source: PolicySource, archive: Archive, evaluator: Any, seed: int, *, originals: Rollouts | None = None,
+    generate_batch: int = 512, device: torch.device | str = "cpu", rank: int = 0, world_size: int = 1,
+    sum_across_ranks: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> Scored:
+    """The one scoring path: ``source``'s policy for every elite of ``archive``, rolled out with reset keys
+    ``seed`` (the same seed drives the source's sampling) next to the originals, non-finite results masked,
+    scored by :func:`score_rollouts`.
+
+    Args:
+        source: What makes the policies (elites are handed to it on ``device``, ``generate_batch`` at a time).
+        archive: The elites (a whole archive, or a subset made with :meth:`Archive.select`).
+        evaluator: The compiled rollout (:func:`make_evaluator`).
+        seed: Sampling seed and reset-key seed.
+        originals: The originals' rollouts with this evaluator and seed, when already known (a cache); without
+            them the originals are rolled out in the same evaluator calls as the source's policies.
+        rank, world_size, sum_across_ranks: Share the rollouts out across processes (:func:`evaluate_policies`).
+    """
+    generated = source_policies(source, archive, seed, generate_batch, device)
+    shard = dict(rank=rank, world_size=world_size, sum_across_ranks=sum_across_ranks)
+    if originals is None:
+        both = [torch.cat([a, b]) for a, b in zip(archive_policies(archive), generated)]
+        originals, gen = evaluate_policies(evaluator, *both, seed, **shard).split(len(archive))
+    else:
+        if len(originals) != len(archive):
+            raise ValueError(f"{len(originals)} original rollouts for {len(archive)} elites")
+        gen = evaluate_policies(evaluator, *generated, seed, **shard)
+    return score_rollouts(archive, originals, gen)
 
 
 def evaluate_seed(
-    source: ReconstructionSource, archive: Archive, evaluator: Any, seed: int, settings: RolloutSettings,
+    source: PolicySource, archive: Archive, evaluator: Any, seed: int, settings: RolloutSettings,
     bar: tqdm | None = None, cache: RolloutCache | None = None,
 ) -> SeedResult:
     """Steps 1-4 of the module docstring for one seed (the same seed drives the source's sampling).
@@ -218,14 +311,27 @@ def evaluate_seed(
         return out
 
     orig = rollout("originals", originals, seed, cached=True)
-    gen = rollout("model policies", source_policies(source, archive, seed, settings.generate_batch), seed)
+    if bar is not None:
+        bar.set_postfix_str(f"seed {seed}: model policies")
+    scored = rollout_and_score(source, archive, evaluator, seed, originals=orig, generate_batch=settings.generate_batch)
+    if bar is not None:
+        bar.update(1)
     noisy = rollout("noise floor", originals, seed + NOISE_FLOOR_SEED_OFFSET, cached=True)
-    o, g, n = _reconstruct(archive, orig), _reconstruct(archive, gen), _reconstruct(archive, noisy)
-    return SeedResult(seed, o, g, n, _seed_metrics(o, g, n, orig, gen, noisy))
+    noise = _reconstruct(archive, noisy)
+    floor = compare_reconstructions(noise, scored.original)
+    metrics = dict(scored.metrics)
+    nonfinite = metrics.pop("nonfinite_policies")
+    metrics.update({
+        "noise_floor_qd_ratio": _qd_ratio(floor),
+        "noise_floor_coverage_ratio": floor.coverage_ratio,
+        "noise_floor_reward_ratio": reward_ratio(noisy.objectives, orig.objectives),
+        "nonfinite_policies": nonfinite,
+    })
+    return SeedResult(seed, scored.original, scored.generated, noise, metrics)
 
 
 def reconstruction_report(
-    source: ReconstructionSource, archive: Archive, seeds: Sequence[int] = (0,),
+    source: PolicySource, archive: Archive, seeds: Sequence[int] = (0,),
     settings: RolloutSettings = RolloutSettings(), extra: Mapping[str, Any] | None = None,
     show_progress: bool = True, cache: RolloutCache | None = None,
 ) -> tuple[dict[str, Any], list[SeedResult]]:

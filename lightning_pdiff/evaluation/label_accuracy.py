@@ -25,6 +25,15 @@ if TYPE_CHECKING:
 LABEL_NOISE_SEED_OFFSET = 2_000_003
 
 
+def check_scorable(env: str, labels: Sequence[str], where: str) -> None:
+    """Refuse labels the labeller never writes (e.g. hand-written ones): their class is unknown, so they cannot be
+    scored. ``where`` names the labels file in the message."""
+    unknown = sorted({label for label in labels if behaviour_of(env, label) is None})
+    if unknown:
+        raise ValueError(f"{where}: {len(unknown)} labels the labeller never writes, e.g. {unknown[0]!r}; label "
+                         "accuracy needs labels from `pdiff archive label` (or pass --label-episodes 0)")
+
+
 def label_hits(archive: Archive, requested: Sequence[str], features: dict[str, np.ndarray],
                thresholds: LabelThresholds) -> tuple[np.ndarray, list[str]]:
     """``(hit per policy, label each policy's behaviour gets)`` for policies rolled out to ``features``."""

@@ -29,6 +29,9 @@ from torchmetrics.utilities import dim_zero_cat
 
 from lightning_pdiff.archive.archive import GridSpec
 
+# The one QD score lives with the archive (``archive`` may not import ``evaluation``); re-exported here.
+from lightning_pdiff.archive.archive import qd_score as qd_score  # noqa: E402
+
 ArrayLike = np.ndarray | torch.Tensor | Sequence[float] | Sequence[Sequence[float]]
 
 #: How :func:`gaussian_js_divergence` builds the mixture Gaussian ``M`` (see there).
@@ -235,46 +238,6 @@ def mean_error_in_measure(target_measures: ArrayLike, achieved_measures: ArrayLi
 
 
 # ---------------------------------------------------------------------------------- archive-level metrics
-def qd_score(
-    objectives: ArrayLike,
-    traj_lengths: ArrayLike | None = None,
-    offset_per_step: float | None = None,
-    convention: Literal["ppga", "pyribs"] = "ppga",
-    pyribs_offset: float = 0.0,
-) -> float:
-    """QD score of an archive's elites (one objective per filled cell), as :meth:`Archive.qd_score`.
-
-    Args:
-        objectives: ``(E,)`` elite objectives.
-        traj_lengths: ``(E,)`` episode lengths behind them (``"ppga"`` with a non-zero offset only).
-        offset_per_step: ``"ppga"``: per-step offset, e.g. ``QD_OFFSETS_PER_STEP[env]``; required.
-        convention: ``"ppga"``: ``sum(objective + offset_per_step * traj_length)``. ``"pyribs"``:
-            ``sum(objective - pyribs_offset)`` (pyribs' ``qd_score_offset``).
-        pyribs_offset: Offset subtracted per elite in the pyribs convention.
-
-    Raises:
-        ValueError: unknown convention, non-finite objectives, or a PPGA score without the offset, or with a
-            non-zero offset but no trajectory lengths.
-    """
-    obj = _to_numpy(objectives).ravel()
-    if not np.isfinite(obj).all():
-        raise ValueError("QD score needs finite elite objectives")
-    if convention == "pyribs":
-        return float(np.sum(obj - pyribs_offset))
-    if convention != "ppga":
-        raise ValueError(f"unknown QD-score convention {convention!r} (expected 'ppga' or 'pyribs')")
-    if offset_per_step is None:
-        raise ValueError("PPGA QD score needs offset_per_step (e.g. QD_OFFSETS_PER_STEP[env_name])")
-    if traj_lengths is None:
-        if offset_per_step != 0.0:
-            raise ValueError("PPGA QD score with a non-zero offset needs trajectory lengths")
-        return float(obj.sum())
-    lengths = _to_numpy(traj_lengths).ravel()
-    if lengths.shape != obj.shape:
-        raise ValueError(f"traj_lengths {lengths.shape} and objectives {obj.shape} differ in shape")
-    return float(np.sum(obj + offset_per_step * lengths))
-
-
 def coverage(measures: ArrayLike, grid: GridSpec) -> float:
     """Fraction of ``grid``'s cells holding at least one of ``measures`` ``(N, k)`` (non-finite rows dropped)."""
     m = _as_measures(measures, "measures")

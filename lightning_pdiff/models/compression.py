@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 from torch import nn
 
 from lightning_pdiff.archive.spec import PolicySpec
+
+if TYPE_CHECKING:
+    from lightning_pdiff.models.ldm import LatentDiffusionModule
+    from lightning_pdiff.models.vae import VAEModule
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
@@ -32,6 +37,12 @@ class Compression:
     def model_fraction(self) -> float:
         """``model_params / archive_params`` (the paper's formula as written, the inverse of ``ratio``)."""
         return self.model_params / self.archive_params
+
+    def report(self) -> dict[str, float | int]:
+        """The keys a reconstruction report holds: ``compression_ratio``, ``model_parameters``,
+        ``archive_parameters``."""
+        return {"compression_ratio": self.ratio, "model_parameters": self.model_params,
+                "archive_parameters": self.archive_params}
 
 
 def compression_ratio(
@@ -62,3 +73,28 @@ def compression_ratio(
     if model <= 0 or archive <= 0 or diffusion_params < 0:
         raise ValueError(f"need positive sizes, got model={model} ({diffusion_params} diffusion), archive={archive}")
     return Compression(model, archive, archive / model)
+
+
+def model_compression(model: VAEModule | LatentDiffusionModule, num_policies: int, spec: PolicySpec
+                      ) -> dict[str, float | int]:
+    """:meth:`Compression.report` of a trained model over its archive, counted as the paper does: the decoder for
+    a VAE, the decoder plus the diffusion network and conditioner for an LDM. A text LDM also gets
+    ``compression_ratio_without_text_encoder`` (its pretrained encoder left out).
+
+    Args:
+        model: The VAE or latent diffusion module.
+        num_policies: Elites in the archive.
+        spec: Their architecture.
+    """
+    decoder = count_parameters(model.vae.decoder)
+    diffusion_net = getattr(model, "diffusion", None)
+    if diffusion_net is None:  # a VAE
+        return compression_ratio(decoder, num_policies, spec).report()
+    diffusion = count_parameters(diffusion_net)
+    out = compression_ratio(decoder, num_policies, spec, diffusion_params=diffusion).report()
+    if model.hparams.conditioning == "text":
+        text = count_parameters(model.conditioner.encoder)
+        out["compression_ratio_without_text_encoder"] = compression_ratio(
+            decoder, num_policies, spec, diffusion_params=diffusion - text
+        ).ratio
+    return out

@@ -10,17 +10,21 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import inspect
 import pickle
 import tempfile
 from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from lightning_pdiff.models.ldm.lightning_module import LatentDiffusionModule
 from lightning_pdiff.models.vae.lightning_module import VAEModule
+
+if TYPE_CHECKING:
+    from lightning.pytorch import LightningModule
+
+    from lightning_pdiff.archive import Archive
 
 #: The classes a checkpoint may name; nothing else is ever imported from a checkpoint's hyperparameters.
 MODEL_CLASSES: dict[str, type] = {
@@ -141,7 +145,7 @@ def _model_class(path: Path, hparams: dict[str, Any]) -> type:
     return LatentDiffusionModule if "vae_checkpoint" in hparams else VAEModule
 
 
-def restoring_from(module: Any) -> str:
+def restoring_from(module: LightningModule) -> str:
     """The checkpoint file a LightningModule is being restored from, for messages (``trainer.ckpt_path``)."""
     try:
         path = module.trainer.ckpt_path
@@ -268,7 +272,7 @@ def _text_encoder_source(
         yield folder
 
 
-def _build(path: Path, cls: type, kwargs: dict[str, Any], state: Mapping[str, Any]) -> Any:
+def _build(path: Path, cls: type, kwargs: dict[str, Any], state: Mapping[str, Any]) -> VAEModule | LatentDiffusionModule:
     try:
         model = cls(**kwargs)
     except CheckpointError:
@@ -324,8 +328,8 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu",
     cls = _model_class(path, hparams)
     state = ckpt["state_dict"]
     check_finite(path, state)
-    accepted = inspect.signature(cls.__init__).parameters
-    kwargs = {k: v for k, v in hparams.items() if k in accepted and k != "self"}
+    # A checkpoint that predates an argument gets the value it was trained with, not today's default.
+    kwargs = cls.checkpoint_arguments(hparams)
     if cls is LatentDiffusionModule and kwargs.get("vae_hparams") is None:
         raise CheckpointError(f"{path}: this diffusion checkpoint does not record its VAE's hyperparameters")
     pretrained_text = kwargs.get("conditioning") == "text" and not kwargs.get("text_encoder_config")
@@ -381,3 +385,90 @@ def load_generator(path: str | Path, map_location: str | torch.device = "cpu",
             "pass a latent diffusion (LDM) checkpoint trained on top of it"
         )
     return loaded
+
+
+# ------------------------------------------------------------------------------- the archive a model runs on
+def model_archive(loaded: LoadedModel, path: str | None = None, check_policies: bool = True,
+                  **read_options: Any) -> tuple[str, Archive]:
+    """``(path, archive)``: ``path``, else the archive the checkpoint was trained on
+    (:meth:`LoadedModel.training_archive`), read with ``read_options`` (:func:`~lightning_pdiff.archive.load_archive`
+    arguments).
+
+    Args:
+        loaded: The model.
+        path: Another archive to use (``--archive``).
+        check_policies: Refuse an archive whose policies are not the ones the model makes.
+
+    Raises:
+        CheckpointError: ``path`` is not given and the checkpoint records no archive.
+        FileNotFoundError: the recorded archive is not found.
+        ArchiveError: the archive cannot be read.
+        ValueError: other policies than the model's.
+    """
+    from lightning_pdiff.archive import load_archive
+
+    path = path or loaded.training_archive()
+    archive = load_archive(path, **read_options)
+    spec = loaded.model.policy_spec
+    if check_policies and spec != archive.spec:
+        raise ValueError(
+            f"{path}: its policies ({archive.spec.describe()}) differ from the model's ({spec.describe()}) in "
+            f"{loaded.path}"
+        )
+    return path, archive
+
+
+def training_archive_if_readable(loaded: LoadedModel) -> tuple[Archive | None, str]:
+    """:func:`model_archive` for commands that can do without it: the training archive, or ``None`` with the
+    reason it cannot be had."""
+    from lightning_pdiff.archive import ArchiveError
+
+    if loaded.archive_path is None:
+        return None, "the checkpoint does not record its training archive"
+    try:
+        path = loaded.training_archive()
+    except FileNotFoundError:
+        return None, f"its training archive {loaded.archive_path} is not found"
+    try:
+        return model_archive(loaded, path, check_policies=False)[1], ""
+    except (ArchiveError, OSError) as e:
+        return None, f"its training archive cannot be read: {e}"
+
+
+def check_conditions(loaded: LoadedModel, archive: Archive, where: str) -> None:
+    """Refuse an archive whose elites a diffusion model cannot be conditioned on: no labels for a text model,
+    another number of measures for a measure model (``where`` names the archive in the message)."""
+    if loaded.conditioning == "text" and archive.labels is None:
+        raise ValueError(f"{where}: has no labels for the text model {loaded.path}; pass --labels")
+    if loaded.conditioning == "measures" and archive.measure_dim != loaded.model.hparams.measure_dim:
+        raise ValueError(f"{where}: has {archive.measure_dim} measures, the model {loaded.path} "
+                         f"{loaded.model.hparams.measure_dim}")
+
+
+def model_env(loaded: LoadedModel, archive: Archive | None, why_no_archive: str = "", name: str | None = None,
+              backend: str | None = None, episode_length: int | None = None) -> dict[str, Any]:
+    """The env a model's policies run in, ``{"name", "backend", "episode_length"}``: the arguments where given,
+    else what the training ``archive`` records (``None``: not available, for the reason ``why_no_archive``).
+
+    Raises:
+        ValueError: no env given or recorded, an unknown env, or one the model's policies do not fit.
+    """
+    from lightning_pdiff.envs import ENV_SPECS
+    from lightning_pdiff.envs.locomotion import BRAX_V1
+
+    recorded = archive.env if archive is not None else None
+    name = name or (recorded.name if recorded else None)
+    if name is None:
+        reason = why_no_archive or f"its training archive {loaded.archive_path} does not record one"
+        raise ValueError(f"{loaded.path}: the env is unknown ({reason}): pass --env (one of {sorted(ENV_SPECS)})")
+    if name not in ENV_SPECS:
+        raise ValueError(f"unknown env {name!r}; known: {sorted(ENV_SPECS)}")
+    backend = backend or (recorded.backend if recorded else "spring")
+    episode_length = episode_length or (recorded.episode_length if recorded else 1000)
+    spec = loaded.model.policy_spec
+    env_spec = ENV_SPECS[name]
+    # ENV_SPECS hold current Brax's sizes; Brax v1 (PPGA archives) had other observations, so no check there.
+    if backend != BRAX_V1 and (spec.obs_dim, spec.action_dim) != (env_spec.obs_dim, env_spec.action_dim):
+        raise ValueError(f"{loaded.path}: generates {spec.describe()}, which does not fit {name} "
+                         f"(obs={env_spec.obs_dim}, act={env_spec.action_dim})")
+    return {"name": name, "backend": backend, "episode_length": int(episode_length)}

@@ -9,9 +9,13 @@ reproduce every elite exactly, so the configs can decay the rate to a small frac
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
+
+if TYPE_CHECKING:
+    import lightning as L
+    from lightning.pytorch.utilities.types import OptimizerLRScheduler
 
 LRSchedule = Literal["constant", "cosine"]
 
@@ -32,7 +36,7 @@ def with_schedule(
     total_steps: int | float,
     warmup_steps: int = 0,
     final_fraction: float = 0.01,
-) -> Any:
+) -> OptimizerLRScheduler:
     """What ``configure_optimizers`` returns: the optimiser alone (``constant``) or with a per-step scheduler.
 
     Raises:
@@ -56,7 +60,7 @@ def with_schedule(
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
 
-def scheduled(module: Any, optimizer: torch.optim.Optimizer) -> Any:
+def scheduled(module: L.LightningModule, optimizer: torch.optim.Optimizer) -> OptimizerLRScheduler:
     """``configure_optimizers``' return value for a module with the ``lr_schedule``, ``lr_warmup_steps`` and
     ``lr_final_fraction`` hyperparameters, decaying over its trainer's steps (only asked for when it decays)."""
     h = module.hparams

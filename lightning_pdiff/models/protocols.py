@@ -1,17 +1,49 @@
 """What the rest of the package (callbacks, commands) needs from a generative model of policies.
 
-Callbacks and commands talk to a model through :class:`PolicyGenerator`, not through its class, so any model
-with a conforming ``generate`` (the latent diffusion model, a baseline) can be evaluated the same way.
+Callbacks and commands talk to a model through a protocol, not through its class:
+
+* :class:`PolicySource` (``make_policies(elites, seed)``): one policy per archive elite. The VAE reconstructs
+  the elite, the LDM generates from its measures or label, the PCA baseline projects it. The rollout callback
+  and ``pdiff evaluate reconstruct`` score any such source the same way
+  (:func:`lightning_pdiff.evaluation.fidelity.rollout_and_score`).
+* :class:`PolicyGenerator` (``generate(measures | texts, ...)``): policies for free conditions, not tied to
+  elites (composition, sampling).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+
+#: ``(params (B, P), obs_mean (B, obs), obs_var (B, obs))``: flat PPGA-layout parameters and observation
+#: normalisers, in archive units.
+Policies = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+@runtime_checkable
+class PolicySource(Protocol):
+    """Anything that makes one policy per archive elite: the VAE, the LDM, a baseline.
+
+    The rollout callback, the reconstruction report and the tests call only this method.
+    """
+
+    def make_policies(self, elites: Mapping[str, Any], seed: int) -> Policies:
+        """One policy per elite, in the elites' order.
+
+        Args:
+            elites: A batch in the DataModules' format (:func:`lightning_pdiff.data.datamodules.elite_batch`):
+                ``params``, ``obs_mean``, ``obs_var``, ``measures``, ``objective``, ``index`` tensors on the
+                caller's device, plus ``label`` (a list of str) when the archive has labels.
+            seed: Seed of any sampling; the same seed gives the same policies (deterministic sources ignore it).
+
+        Returns:
+            :data:`Policies` for the ``m`` elites.
+        """
+        ...
 
 
 @dataclasses.dataclass
@@ -57,6 +89,7 @@ class PolicyGenerator(Protocol):
         self,
         measures: torch.Tensor | np.ndarray | None = None,
         texts: Sequence[str] | None = None,
+        *,
         guidance_scale: float | None = None,
         num_steps: int | None = None,
         seed: int | None = 0,

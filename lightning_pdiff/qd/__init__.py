@@ -1,1 +1,1 @@
-"""Quality-Diversity tools: the MAP-Elites archive generator (and, later, the behaviour labeller)."""
+"""Quality-Diversity tools: the archive generator (CMA-MAE or MAP-Elites Iso+LineDD) and the behaviour labeller."""

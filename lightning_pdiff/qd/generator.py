@@ -50,7 +50,7 @@ from typing import Any, Literal
 import numpy as np
 
 from lightning_pdiff.archive import Archive, ArchiveError, EnvInfo, GridSpec, PolicySpec, load_archive, save_archive
-from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP
+from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP, qd_score
 
 log = logging.getLogger(__name__)
 
@@ -397,8 +397,7 @@ class ArchiveGenerator:
         if self.archive.empty:
             return 0.0
         d = self.archive.data(["objective", "traj_length"])
-        offset = QD_OFFSETS_PER_STEP.get(self.config.env, 0.0)
-        return float(np.sum(d["objective"].astype(np.float64) + offset * d["traj_length"]))
+        return qd_score(d["objective"], d["traj_length"], QD_OFFSETS_PER_STEP.get(self.config.env, 0.0))
 
     # ------------------------------------------------------------------ export
     def to_archive(self) -> Archive:

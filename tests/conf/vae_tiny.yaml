@@ -2,6 +2,8 @@
 # CVT subset (8 policies: 2 slices of 4) with 2 episodes of 50 steps after every validation. Run from a scratch
 # folder (paths below are relative to the working directory) and pass the archive:
 #   pdiff fit --config tests/conf/vae_tiny.yaml --data.init_args.archive_path ARCHIVE
+# Logs in logs/vae_tiny/version_N, checkpoints (the best by reward ratio, the latest as last.ckpt) in
+# logs/vae_tiny/checkpoints: `--ckpt_path last` looks there, not in a new logger version.
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.vae.VAEModule
@@ -27,24 +29,14 @@ trainer:
   log_every_n_steps: 1
   enable_progress_bar: false
   enable_model_summary: false
-  logger:
-    class_path: lightning.pytorch.loggers.TensorBoardLogger
-    init_args:
-      save_dir: logs
-      name: vae_tiny
-  callbacks:
-    - class_path: callbacks.RolloutEvaluation
-      init_args:
-        every_n_epochs: 1    # also fires in `validate` (current_epoch 0 there)
-        n_regions: 4
-        num_episodes: 2
-        episode_length: 50
-        slice_size: 4
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        dirpath: checkpoints  # explicit: `--ckpt_path last` looks here, not in a new logger version
-        save_last: true
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_top_k: -1
-        filename: "epoch{epoch:03d}"
-        auto_insert_metric_name: false
+  default_root_dir: logs/vae_tiny
+rollout:
+  every_n_epochs: 1          # also fires in `validate` (current_epoch 0 there)
+  n_regions: 4
+  num_episodes: 2
+  episode_length: 50
+  slice_size: 4
+checkpoint:
+  monitor: rollout/reward_ratio
+  mode: max
+  filename: "epoch{epoch:03d}-reward_ratio{rollout/reward_ratio:.3f}"

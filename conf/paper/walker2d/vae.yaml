@@ -1,10 +1,13 @@
-# Paper replica, VAE for walker2d: conf/walker2d/vae.yaml (the paper's hyperparameters, same data and
-# training) with the research code's networks (SumeetBatra/diffusion_models): its full-resolution CNN
+# Paper replica, VAE for walker2d: the paper's hyperparameters and training, on the data of
+# conf/walker2d/vae.yaml, with the research code's networks (SumeetBatra/diffusion_models): its full-resolution CNN
 # encoder and its graph-hypernetwork decoder (MLP_GHN: every weight matrix sliced from one predicted
 # max-size matrix) with its obs-normaliser decoder. Parameter counts and where the replica differs: README,
 # "Paper replica".
 #   pdiff fit --config conf/paper/walker2d/vae.yaml [--config conf/trainer/gpu.yaml]
 # Data: the shipped walker2d MAP-Elites archive (see README).
+# Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
+# callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
+# <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.vae.VAEModule
@@ -17,6 +20,7 @@ model:
     kl_coef: 1.0e-06
     functional_weight: 0.0
     lr: 1.0e-04
+    lr_schedule: constant
 data:
   class_path: lightning_pdiff.data.PolicyDataModule
   init_args:
@@ -26,33 +30,11 @@ data:
 trainer:
   max_epochs: 500
   gradient_clip_val: 1.0
-  check_val_every_n_epoch: 1
   default_root_dir: runs/paper/walker2d/vae
-  logger:
-    class_path: lightning.pytorch.loggers.TensorBoardLogger
-    init_args:
-      save_dir: runs/paper/walker2d
-      name: vae
-  callbacks:
-    - class_path: callbacks.RolloutEvaluation
-      init_args:
-        every_n_epochs: 10   # the paper: every 10 epochs
-        n_regions: 50        # CVT subset of 50 elites
-        num_episodes: 50     # 50 episodes per policy; episode length from the archive
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        dirpath: runs/paper/walker2d/vae/checkpoints
-        monitor: rollout/reward_ratio
-        mode: max
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_last: false      # last.ckpt comes from the checkpoint below
-        auto_insert_metric_name: false
-        filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:              # the latest epoch, also as last.ckpt (resume: --ckpt_path last)
-        dirpath: runs/paper/walker2d/vae/checkpoints
-        every_n_epochs: ${trainer.callbacks[0].init_args.every_n_epochs}
-        save_top_k: 1         # no monitor: keeps the most recent
-        save_last: true
-        auto_insert_metric_name: false
-        filename: "latest-epoch{epoch:04d}"
+rollout:                     # the paper: every 10 epochs, 50 episodes per policy of the 50-region CVT subset
+  every_n_epochs: 10
+  num_episodes: 50
+checkpoint:                  # the best epoch by reward ratio (the LDMs: by mean error in measure)
+  monitor: rollout/reward_ratio
+  mode: max
+  filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"

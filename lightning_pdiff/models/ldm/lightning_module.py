@@ -9,10 +9,9 @@ normaliser, latent scale, UNet, conditioner, schedule arguments) is saved in thi
 from __future__ import annotations
 
 import contextlib
-import inspect
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import lightning as L
 import numpy as np
@@ -28,13 +27,30 @@ from lightning_pdiff.models.ldm.conditioners import (
     MeasureConditioner,
     TextConditioner,
 )
-from lightning_pdiff.models.ldm.unet import ConditionalUNet, LatentDiffusion, SamplerKind
+from lightning_pdiff.models.ldm.diffusion import LatentDiffusion, SamplerKind
+from lightning_pdiff.models.ldm.unet import ConditionalUNet
 from lightning_pdiff.models.optim import LRSchedule, scheduled
-from lightning_pdiff.models.protocols import GeneratedPolicies
+from lightning_pdiff.models.protocols import GeneratedPolicies, Policies
 from lightning_pdiff.models.vae.lightning_module import VAEModule
 from lightning_pdiff.models.vae.torch_model import PolicyVAE
 
+if TYPE_CHECKING:
+    from lightning.pytorch.utilities.types import OptimizerLRScheduler
+
 Batch = Mapping[str, Any]
+
+#: The paper's values of the :class:`LatentDiffusionModule` arguments whose defaults are the measured recipe;
+#: every ``conf/paper/<env>/ldm.yaml`` spells them out. They were the defaults before, so a checkpoint that
+#: predates one of these arguments was trained with its value here
+#: (:meth:`LatentDiffusionModule.checkpoint_arguments`).
+PAPER_SETTINGS: dict[str, Any] = {
+    "condition_embedding": False,
+    "measure_fourier_features": 0,
+    "prediction_type": "epsilon",
+    "lr_schedule": "constant",
+    "sampler": "ddim",
+    "num_sampling_steps": 100,
+}
 
 
 class LatentDiffusionModule(L.LightningModule):
@@ -51,6 +67,12 @@ class LatentDiffusionModule(L.LightningModule):
 
     Logged: ``train/loss``, ``val/loss`` (validation draws its steps and noise from a seeded generator, so the
     value is comparable across epochs).
+
+    The defaults are the measured recipe (README "Fidelity on the shipped archive"), which ``conf/<env>/ldm.yaml``
+    use: Fourier features of the measures, the condition also in the UNet's time embedding, clean-latent
+    prediction, a cosine learning-rate decay, and DPM-Solver++(2M) sampling in 5 steps. The paper's settings
+    (raw measures, cross-attention only, noise prediction, a constant rate, 100 DDIM steps, the research code's
+    UNet) are spelled out in ``conf/paper/<env>/ldm.yaml``, which replicates the paper.
 
     Args:
         vae_checkpoint: Checkpoint of a trained :class:`~lightning_pdiff.models.vae.VAEModule`.
@@ -77,12 +99,12 @@ class LatentDiffusionModule(L.LightningModule):
         beta_schedule: ``"cosine"`` (paper) or ``"linear"``.
         beta_start: First beta of the linear schedule.
         beta_end: Last beta of the linear schedule.
-        prediction_type: ``"epsilon"`` (paper), ``"sample"`` or ``"v_prediction"``.
+        prediction_type: ``"sample"`` (the clean latent), ``"epsilon"`` (paper) or ``"v_prediction"``.
         cond_dropout: Share of training conditions replaced by the null condition (0: no guidance possible).
         lr: AdamW learning rate of the UNet and conditioner heads (paper: 1e-3).
         weight_decay: AdamW weight decay.
-        lr_schedule: ``"constant"`` (paper) or ``"cosine"``: decay per step to ``lr_final_fraction`` of each
-            group's rate at the end of training (see :mod:`lightning_pdiff.models.optim`).
+        lr_schedule: ``"cosine"``: decay per step to ``lr_final_fraction`` of each group's rate at the end of
+            training (see :mod:`lightning_pdiff.models.optim`), or ``"constant"`` (paper).
         lr_warmup_steps: Linear warm-up steps of the cosine schedule.
         lr_final_fraction: Share of the rates left at the end of the cosine schedule.
         text_encoder: Hub id or local folder of the text encoder (text conditioning); see
@@ -95,8 +117,8 @@ class LatentDiffusionModule(L.LightningModule):
         encode_batch_size: Elites per VAE pass when encoding the archive.
         num_sampling_steps: Default sampling steps of :meth:`generate` (paper: 100).
         eta: Default DDIM eta of :meth:`generate` (paper: 0).
-        sampler: Default sampler of :meth:`generate`: ``"ddim"`` (paper) or ``"dpm_solver"`` (DPM-Solver++(2M),
-            as accurate in far fewer steps; see ``benchmarks/ldm.py``).
+        sampler: Default sampler of :meth:`generate`: ``"dpm_solver"`` (DPM-Solver++(2M), as accurate as DDIM in
+            far fewer steps; see ``benchmarks/ldm.py``) or ``"ddim"`` (paper).
         guidance_scale: Default classifier-free guidance scale of :meth:`generate`.
         vae_hparams: Filled in from ``vae_checkpoint`` and saved, so a checkpoint of this module rebuilds the
             VAE without the VAE file (its weights are in this module's state). Leave unset.
@@ -115,20 +137,20 @@ class LatentDiffusionModule(L.LightningModule):
         norm_groups: int = 32,
         transformer_depth: int = 1,
         dropout: float = 0.0,
-        condition_embedding: bool = False,
+        condition_embedding: bool = True,
         unet_options: dict[str, Any] | None = None,
         measure_hidden: int = 256,
-        measure_fourier_features: int = 0,
+        measure_fourier_features: int = 64,
         measure_fourier_scale: float = 10.0,
         num_train_steps: int = 600,
         beta_schedule: BetaSchedule = "cosine",
         beta_start: float = 1e-4,
         beta_end: float = 0.02,
-        prediction_type: PredictionType = "epsilon",
+        prediction_type: PredictionType = "sample",
         cond_dropout: float = 0.1,
         lr: float = 1e-3,
         weight_decay: float = 0.01,
-        lr_schedule: LRSchedule = "constant",
+        lr_schedule: LRSchedule = "cosine",
         lr_warmup_steps: int = 0,
         lr_final_fraction: float = 0.01,
         text_encoder: str = DEFAULT_TEXT_ENCODER,
@@ -138,11 +160,11 @@ class LatentDiffusionModule(L.LightningModule):
         local_files_only: bool = False,
         cache_latents: bool = True,
         encode_batch_size: int = 512,
-        num_sampling_steps: int = 100,
+        num_sampling_steps: int = 5,
         eta: float = 0.0,
         guidance_scale: float = 1.0,
         vae_hparams: dict[str, Any] | None = None,
-        sampler: SamplerKind = "ddim",
+        sampler: SamplerKind = "dpm_solver",
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -161,12 +183,12 @@ class LatentDiffusionModule(L.LightningModule):
                 ) from None
             # A NaN VAE would only show up later, as a latent scale that cannot be fitted.
             check_finite(vae_checkpoint, ckpt["state_dict"])
-            vae_hparams = _vae_arguments(ckpt.get("hyper_parameters", {}))
+            vae_hparams = VAEModule.checkpoint_arguments(ckpt.get("hyper_parameters", {}))
             self.hparams["vae_hparams"] = vae_hparams
             vae_module = VAEModule(**vae_hparams)
             vae_module.load_state_dict(ckpt["state_dict"])
         else:
-            vae_module = VAEModule(**_vae_arguments(vae_hparams))
+            vae_module = VAEModule(**VAEModule.checkpoint_arguments(vae_hparams))
         self.vae: PolicyVAE = vae_module.vae
         self.vae.requires_grad_(False)
         self.vae.eval()
@@ -203,6 +225,15 @@ class LatentDiffusionModule(L.LightningModule):
         self._latent_cache: torch.Tensor | None = None
 
     latent_scale: torch.Tensor
+
+    @classmethod
+    def checkpoint_arguments(cls, hparams: Mapping[str, Any]) -> dict[str, Any]:
+        """The constructor arguments a checkpoint's hyperparameters describe: its entries that are arguments
+        (without e.g. LightningCLI's private ``_instantiator``), and for an argument of :data:`PAPER_SETTINGS` that
+        the checkpoint predates, the value it was trained with rather than today's default."""
+        from lightning_pdiff.models.hparams import checkpoint_arguments
+
+        return checkpoint_arguments(cls, hparams, PAPER_SETTINGS)
 
     # ------------------------------------------------------------------ facts
     @property
@@ -328,7 +359,7 @@ class LatentDiffusionModule(L.LightningModule):
         return z * self.latent_scale
 
     # ------------------------------------------------------------------ training
-    def _conditions(self, batch: Batch) -> Any:
+    def _conditions(self, batch: Batch) -> torch.Tensor | Sequence[str]:
         return batch[self.conditioner.batch_key]
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
@@ -350,7 +381,7 @@ class LatentDiffusionModule(L.LightningModule):
         loss = self._eval_loss(batch, batch_idx)
         self.log("test/loss", loss, on_epoch=True, batch_size=len(batch["index"]), sync_dist=True)
 
-    def configure_optimizers(self) -> Any:
+    def configure_optimizers(self) -> OptimizerLRScheduler:
         text_params = []
         if isinstance(self.conditioner, TextConditioner):
             text_params = list(self.conditioner.encoder.parameters())
@@ -397,12 +428,13 @@ class LatentDiffusionModule(L.LightningModule):
         self,
         measures: torch.Tensor | np.ndarray | Sequence[Sequence[float]] | None = None,
         texts: Sequence[str] | None = None,
+        *,
         guidance_scale: float | None = None,
         num_steps: int | None = None,
+        sampler: SamplerKind | None = None,
         eta: float | None = None,
         seed: int | None = 0,
         batch_size: int = 1024,
-        sampler: SamplerKind | None = None,
     ) -> torch.Tensor:
         """Sample VAE latents for conditions (arguments as :meth:`generate`).
 
@@ -431,43 +463,49 @@ class LatentDiffusionModule(L.LightningModule):
         self,
         measures: torch.Tensor | np.ndarray | Sequence[Sequence[float]] | None = None,
         texts: Sequence[str] | None = None,
+        *,
         guidance_scale: float | None = None,
         num_steps: int | None = None,
-        seed: int | None = 0,
-        eta: float | None = None,
-        batch_size: int = 1024,
         sampler: SamplerKind | None = None,
+        eta: float | None = None,
+        seed: int | None = 0,
+        batch_size: int = 1024,
     ) -> GeneratedPolicies:
-        """Generate one policy per condition: DDIM in latent space, then the VAE decoder.
+        """Generate one policy per condition: diffusion sampling in latent space, then the VAE decoder.
+
+        The conditions are the only positional arguments; the sampling settings are keywords.
 
         Args:
             measures: ``(B, k)`` target measures (measure-conditioned models).
             texts: ``B`` text labels (text-conditioned models).
             guidance_scale: Classifier-free guidance scale (default: the ``guidance_scale`` hyperparameter).
-            num_steps: DDIM steps (default: ``num_sampling_steps``).
+            num_steps: Sampling steps (default: ``num_sampling_steps``).
+            sampler: ``"dpm_solver"`` or ``"ddim"`` (default: the ``sampler`` hyperparameter).
+            eta: DDIM eta (default: the ``eta`` hyperparameter; DPM-Solver takes 0 only).
             seed: Seed of the sampling noise (None: fresh randomness). The same seed, conditions and settings
                 give the same policies.
-            eta: DDIM eta (default: the ``eta`` hyperparameter).
             batch_size: Conditions per sampling pass.
-            sampler: ``"ddim"`` or ``"dpm_solver"`` (default: the ``sampler`` hyperparameter).
 
         Returns:
             Flat PPGA-layout parameters ``(B, P)`` with obs means and variances ``(B, obs)``, archive units.
         """
-        latents = self.sample_latents(measures, texts, guidance_scale, num_steps, eta, seed, batch_size, sampler)
+        latents = self.sample_latents(
+            measures, texts, guidance_scale=guidance_scale, num_steps=num_steps, sampler=sampler, eta=eta, seed=seed,
+            batch_size=batch_size,
+        )
         parts = [self.vae.decode(z) for z in latents.split(batch_size)]
         params, obs_mean, obs_var = (torch.cat(p) for p in zip(*parts))
         return GeneratedPolicies(params, obs_mean, obs_var)
 
-    def rollout_policies(
+    def make_policies(
         self,
         elites: Mapping[str, Any],
         seed: int,
         guidance_scale: float | None = None,
         num_steps: int | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One generated policy per elite, conditioned on its measures or its label (for the rollout callback and
-        the reconstruction report).
+    ) -> Policies:
+        """:class:`~lightning_pdiff.models.protocols.PolicySource`: one generated policy per elite, conditioned on
+        its measures or its label (for the rollout callback and the reconstruction report).
 
         Args:
             elites: A batch in the DataModules' format (``measures``; ``label`` for text conditioning).
@@ -482,10 +520,3 @@ class LatentDiffusionModule(L.LightningModule):
         kind = "measures" if self.hparams.conditioning == "measures" else "texts"
         out = self.generate(**{kind: conditions}, guidance_scale=guidance_scale, num_steps=num_steps, seed=seed)
         return out.params, out.obs_mean, out.obs_var
-
-
-def _vae_arguments(hparams: dict[str, Any]) -> dict[str, Any]:
-    """The entries of ``hparams`` that are VAEModule constructor arguments (drops e.g. LightningCLI's private
-    ``_instantiator`` and anything recorded by mistake)."""
-    accepted = inspect.signature(VAEModule.__init__).parameters
-    return {k: v for k, v in hparams.items() if k in accepted and k != "self"}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal
 
 import lightning as L
 import numpy as np
@@ -13,22 +13,34 @@ from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule, record_archive
 from lightning_pdiff.models.compression import count_parameters
 from lightning_pdiff.models.optim import LRSchedule, scheduled
+from lightning_pdiff.models.protocols import Policies, PolicySource
 from lightning_pdiff.models.vae.loss import VAELoss, VAELossTerms
 from lightning_pdiff.models.vae.torch_model import DecoderType, EncoderType, PolicyVAE
+
+if TYPE_CHECKING:
+    from lightning.pytorch.utilities.types import OptimizerLRScheduler
 
 #: A DataModule batch: ``params (B, P)``, ``obs_mean``/``obs_var (B, obs)`` and other keys the VAE ignores.
 Batch = Mapping[str, Any]
 
+#: The paper's values of the :class:`VAEModule` arguments whose defaults are the measured recipe; every
+#: ``conf/paper/<env>/vae.yaml`` spells them out. They were the defaults before, so a checkpoint that predates
+#: one of these arguments was trained with its value here (:meth:`VAEModule.checkpoint_arguments`).
+PAPER_SETTINGS: dict[str, Any] = {"ghn_hidden": 16, "lr": 1e-4, "lr_schedule": "constant"}
 
-@runtime_checkable
-class PolicyReconstructor(Protocol):
-    """What a callback needs to reconstruct archive elites: ``(params, obs_mean, obs_var)`` in archive units."""
 
-    def reconstruct(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
+#: The old name of :class:`~lightning_pdiff.models.protocols.PolicySource` (what the VAE offers the rollout
+#: callback and the reconstruction report), kept for imports.
+PolicyReconstructor = PolicySource
 
 
 class VAEModule(L.LightningModule):
-    """Trains :class:`~lightning_pdiff.models.vae.torch_model.PolicyVAE` (paper defaults: Adam 1e-4, batch 32).
+    """Trains :class:`~lightning_pdiff.models.vae.torch_model.PolicyVAE`.
+
+    The defaults are the measured recipe (README "Fidelity on the shipped archive"), which ``conf/<env>/vae.yaml``
+    use: the GHN32 decoder, per-parameter archive normalisation, Adam 1e-3 decayed along a cosine to 1e-5.
+    The paper's settings (GHN16, Adam 1e-4 at a constant rate, normalisation per env, the research code's encoder
+    and decoder) are spelled out in ``conf/paper/<env>/vae.yaml``, which replicates the paper.
 
     Built from plain typed arguments so LightningCLI can create it from YAML; :meth:`from_spec` builds it from a
     :class:`PolicySpec`. Gradient clipping belongs to the Trainer: the configs set ``gradient_clip_val: 1.0``
@@ -48,7 +60,7 @@ class VAEModule(L.LightningModule):
         activation: Policy hidden nonlinearity.
         has_logstd: Whether the flat vectors start with ``actor_logstd``.
         latent_shape: Shape of one latent.
-        ghn_hidden: Graph-hypernetwork node state size (8/16/32).
+        ghn_hidden: Graph-hypernetwork node state size (8/16/32; paper: 16).
         head_hidden: Decoder head width (default ``4 * ghn_hidden``).
         code_dim: Decoder code size (default ``8 * ghn_hidden``).
         gnn_rounds: Message-passing forward + backward sweeps.
@@ -62,8 +74,8 @@ class VAEModule(L.LightningModule):
         functional_weight: Weight of the action-error term (0: logged only).
         functional_states: States drawn per policy for the action error.
         lr: Adam learning rate (paper: 1e-4).
-        lr_schedule: ``"constant"`` (paper) or ``"cosine"``: decay per step to ``lr_final_fraction * lr`` at the
-            end of training (see :mod:`lightning_pdiff.models.optim`).
+        lr_schedule: ``"cosine"``: decay per step to ``lr_final_fraction * lr`` at the end of training (see
+            :mod:`lightning_pdiff.models.optim`), or ``"constant"`` (paper).
         lr_warmup_steps: Linear warm-up steps of the cosine schedule.
         lr_final_fraction: Share of ``lr`` left at the end of the cosine schedule.
     """
@@ -76,7 +88,7 @@ class VAEModule(L.LightningModule):
         activation: Literal["tanh", "relu"] = "tanh",
         has_logstd: bool = True,
         latent_shape: tuple[int, ...] = (4, 4, 4),
-        ghn_hidden: int = 16,
+        ghn_hidden: int = 32,
         head_hidden: int | None = None,
         code_dim: int | None = None,
         gnn_rounds: int = 1,
@@ -88,8 +100,8 @@ class VAEModule(L.LightningModule):
         kl_coef: float = 1e-6,
         functional_weight: float = 0.0,
         functional_states: int = 32,
-        lr: float = 1e-4,
-        lr_schedule: LRSchedule = "constant",
+        lr: float = 1e-3,
+        lr_schedule: LRSchedule = "cosine",
         lr_warmup_steps: int = 0,
         lr_final_fraction: float = 0.01,
     ) -> None:
@@ -111,6 +123,15 @@ class VAEModule(L.LightningModule):
         )
         self.loss_fn = VAELoss(self._spec, kl_coef, functional_weight, functional_states)
         self.lr = lr
+
+    @classmethod
+    def checkpoint_arguments(cls, hparams: Mapping[str, Any]) -> dict[str, Any]:
+        """The constructor arguments a checkpoint's hyperparameters describe: its entries that are arguments
+        (without e.g. LightningCLI's private ``_instantiator``), and for an argument of :data:`PAPER_SETTINGS` that
+        the checkpoint predates, the value it was trained with rather than today's default."""
+        from lightning_pdiff.models.hparams import checkpoint_arguments
+
+        return checkpoint_arguments(cls, hparams, PAPER_SETTINGS)
 
     @classmethod
     def from_spec(cls, spec: PolicySpec, **kwargs: Any) -> VAEModule:
@@ -189,7 +210,7 @@ class VAEModule(L.LightningModule):
             torch.from_numpy(np.asarray(archive.obs_var[rows], dtype=np.float32)).to(self.device),
         )
 
-    # ------------------------------------------------------------------ public API for later stages
+    # ------------------------------------------------------------------ encoding and decoding
     def encode(
         self, params: torch.Tensor, obs_mean: torch.Tensor | None = None, obs_var: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,10 +227,9 @@ class VAEModule(L.LightningModule):
         return self.vae.decode(mean)
 
     @torch.no_grad()
-    def rollout_policies(
-        self, elites: Batch, seed: int
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The rollout callback's hook: the reconstructions of ``elites`` (posterior means, so ``seed`` is unused)."""
+    def make_policies(self, elites: Batch, seed: int) -> Policies:
+        """:class:`~lightning_pdiff.models.protocols.PolicySource`: the reconstructions of ``elites`` (posterior
+        means, so ``seed`` is unused)."""
         return self.reconstruct(elites)
 
     def decoder_num_params(self) -> int:
@@ -248,7 +268,7 @@ class VAEModule(L.LightningModule):
         terms = self.compute_losses(batch, sample=False)
         self._log_terms("test", terms, batch["params"].shape[0])
 
-    def configure_optimizers(self) -> Any:
+    def configure_optimizers(self) -> OptimizerLRScheduler:
         """Adam, with the ``lr_schedule``; the fused kernel where this torch supports it on the device (CPU since
         torch 2.4): the decoder's dictionaries make the update a large share of a step, and the per-tensor loop
         costs several times more."""
