@@ -17,6 +17,9 @@ KEY_PACKAGES: tuple[str, ...] = (
     "torch", "lightning", "jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "ribs", "transformers", "numpy",
 )
 
+#: The distributions whose versions decide a Brax rollout's bits.
+ROLLOUT_PACKAGES: tuple[str, ...] = ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "numpy")
+
 #: CPU flags that change what XLA emits for the rollouts (vector widths, FMA).
 _VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "asimd", "sve")
 
@@ -75,9 +78,8 @@ def same_platform(recorded: dict[str, Any] | None, current: dict[str, Any] | Non
     if not recorded:
         return False
     current = current or platform_info()
-    rollout_packages = ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "numpy")
     same_packages = all(
-        recorded.get("packages", {}).get(p) == current["packages"].get(p) for p in rollout_packages
+        recorded.get("packages", {}).get(p) == current["packages"].get(p) for p in ROLLOUT_PACKAGES
     )
     rc, cc = recorded.get("cpu", {}), current["cpu"]
     return same_packages and rc.get("model") == cc["model"] and rc.get("vector_flags") == cc["vector_flags"]

@@ -38,14 +38,11 @@ def label_hits(archive: Archive, requested: Sequence[str], features: dict[str, n
                thresholds: LabelThresholds) -> tuple[np.ndarray, list[str]]:
     """``(hit per policy, label each policy's behaviour gets)`` for policies rolled out to ``features``."""
     env = archive.env.name
+    check_scorable(env, requested, "the requested labels")
     got, classes, _ = label_behaviours(env, features["measures"], features["speeds"], features["lengths"],
                                        archive.env.episode_length, features["heights"], features["pitches"],
                                        thresholds)
     wanted = [behaviour_of(env, label) for label in requested]
-    unknown = sorted({label for label, w in zip(requested, wanted) if w is None})
-    if unknown:
-        raise ValueError(f"labels the labeller never writes cannot be scored, e.g. {unknown[0]!r} "
-                         f"({len(unknown)} such labels); label accuracy needs labels from `pdiff archive label`")
     return np.array([c == w for c, w in zip(classes, wanted)]), got
 
 
@@ -73,6 +70,7 @@ def label_accuracy(archive: Archive, labels: Sequence[str], thresholds: LabelThr
         raise ValueError(f"need one label and one policy per elite ({len(archive)}), got {len(labels)} labels "
                          f"and {len(policies[0])} policies")
     env = archive.env.name
+    check_scorable(env, labels, "the requested labels")  # before any rollout
     params, mean, var = (np.ascontiguousarray(t.detach().cpu().float().numpy()) for t in policies)
     gen = rollout_features(archive, episodes, batch_size, seed, params=params, obs_mean=mean, obs_var=var)
     hits, _ = label_hits(archive, labels, gen, thresholds)

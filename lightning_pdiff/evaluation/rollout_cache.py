@@ -36,9 +36,9 @@ def default_cache_dir() -> Path:
 
 
 def _platform_fingerprint() -> dict[str, Any]:
-    from lightning_pdiff.platform import cpu_info, package_versions
+    from lightning_pdiff.platform import ROLLOUT_PACKAGES, cpu_info, package_versions
 
-    return {"packages": package_versions(("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "numpy")),
+    return {"packages": package_versions(ROLLOUT_PACKAGES),
             "cpu": cpu_info()}
 
 
