@@ -61,8 +61,24 @@ def cpu_info() -> dict[str, Any]:
                     flags = set(value.split())
     except OSError:
         pass
-    return {"machine": platform.machine(), "model": model,
-            "vector_flags": [f for f in _VECTOR_FLAGS if f in flags]}
+    info: dict[str, Any] = {"machine": platform.machine(), "model": model,
+                            "vector_flags": [f for f in _VECTOR_FLAGS if f in flags]}
+    if isa := xla_max_isa():
+        info["xla_cpu_max_isa"] = isa
+    return info
+
+
+def xla_max_isa() -> str | None:
+    """The instruction set XLA is capped at by ``XLA_FLAGS=--xla_cpu_max_isa=...`` (``None``: the host's own).
+
+    Under such a cap XLA compiles as for an older CPU, so its rollouts differ from the host's own: a platform
+    record with a cap never matches one without.
+    """
+    import os
+    import re
+
+    found = re.findall(r"--xla_cpu_max_isa=(\S+)", os.environ.get("XLA_FLAGS", ""))
+    return found[-1].upper() if found else None
 
 
 def platform_info() -> dict[str, Any]:
@@ -82,4 +98,5 @@ def same_platform(recorded: dict[str, Any] | None, current: dict[str, Any] | Non
         recorded.get("packages", {}).get(p) == current["packages"].get(p) for p in ROLLOUT_PACKAGES
     )
     rc, cc = recorded.get("cpu", {}), current["cpu"]
-    return same_packages and rc.get("model") == cc["model"] and rc.get("vector_flags") == cc["vector_flags"]
+    return (same_packages and rc.get("model") == cc["model"] and rc.get("vector_flags") == cc["vector_flags"]
+            and rc.get("xla_cpu_max_isa") == cc.get("xla_cpu_max_isa"))

@@ -49,9 +49,8 @@ def test_foot_contact_reads_link_and_distance() -> None:
         link_idx=(jnp.array([-1, -1, -1, -1]), jnp.array([0, 3, 3, 6])),
         dist=jnp.array([-0.1, 0.2, -0.0, 0.05]),
     )
-    state = types.SimpleNamespace(contact=contact)
     # Foot 3 touches through its second contact (dist 0 counts); foot 6 is above the floor; link 5 has none.
-    assert foot_contact(state, (3, 6, 5)).tolist() == [True, False, False]
+    assert foot_contact(contact, (3, 6, 5)).tolist() == [True, False, False]
 
 
 def test_backends() -> None:

@@ -34,8 +34,9 @@ def test_long_archive_facts(long_archive):
 
 def test_long_archive_elites_replay_with_their_stored_seeds(long_archive):
     """64 elites (the generator's compiled batch) across the archive: equal to the stored objectives and
-    measures on the platform that made it, within the measured cross-platform tolerance elsewhere, and alive
-    at step 1000."""
+    measures on the platform that made it; elsewhere within the 1000-step tolerance, which is statistical (median
+    and 90th percentile of the return error, median measure error, share that keep their cell: see
+    test_shipped_archive.OTHER_PLATFORM); and alive at step 1000."""
     from test_shipped_archive import _assert_replays
 
     from lightning_pdiff.evaluation.evaluator import Evaluator

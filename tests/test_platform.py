@@ -21,6 +21,17 @@ def test_platform_record_names_versions_and_cpu():
     assert not same_platform(other_cpu) and not same_platform(other_mujoco) and not same_platform(None)
 
 
+def test_an_xla_isa_cap_is_another_platform(monkeypatch):
+    """`XLA_FLAGS=--xla_cpu_max_isa=AVX2` compiles as for an older CPU: replays under it expect the tolerance."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    native = platform_info()
+    assert "xla_cpu_max_isa" not in native["cpu"]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1 --xla_cpu_max_isa=avx2")
+    capped = platform_info()
+    assert capped["cpu"]["xla_cpu_max_isa"] == "AVX2"
+    assert not same_platform(native) and same_platform(capped)
+
+
 @pytest.fixture
 def broken_brax(monkeypatch):
     """brax.envs.get_environment failing as it does under mujoco 4.1 (MjModel lost geom_solmix)."""

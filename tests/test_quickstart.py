@@ -32,6 +32,12 @@ def test_quickstart_trains_both_models_and_reports(tmp_path, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert "reward_ratio" in out and "mean_error_in_measure" in out and "tensorboard --logdir" in out
+    # stdout is not a terminal here (captured), as in `pdiff quickstart > log`: plain progress lines, one fit each,
+    # with the losses and the rollout metrics, before the final summary.
+    progress, _, final = out.partition("quickstart finished")
+    assert progress.count("fit started: epoch 0") == 2 and final
+    lines = [ln for ln in progress.splitlines() if ln.startswith("epoch 1/1  step 2  ")]
+    assert len(lines) == 2 and all("loss" in ln and "rollout/reward_ratio" in ln for ln in lines), progress
     summary = json.loads((tmp_path / "summary.json").read_text())
     for model in ("vae", "ldm"):
         s = summary[model]

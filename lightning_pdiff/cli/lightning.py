@@ -18,6 +18,9 @@ TensorBoard logs go to ``<trainer.default_root_dir>/version_N``: a config names 
 are links, which ``--print_config`` does not print (jsonargparse omits link targets) and which cannot be set
 on their own. ``trainer.callbacks`` (default: a LearningRateMonitor) holds anything else.
 
+With stdout not a terminal (a log file, a batch job), the progress bar is replaced by plain lines
+(:class:`lightning_pdiff.cli.progress.PlainProgress`); ``PDIFF_PROGRESS=bar`` keeps the bar anyway.
+
 Configs use omegaconf interpolation (``${...}``) within a file; the resolved config is saved in the log folder
 as ``config.yaml``.
 """
@@ -27,14 +30,16 @@ from __future__ import annotations
 import inspect
 import logging
 import os
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import lightning as L
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from lightning_pdiff.callbacks import RolloutEvaluation
+from lightning_pdiff.cli.progress import PlainProgress, wants_plain_progress
 
 #: ``model.init_args.<name>`` receives ``compute(datamodule)`` at instantiation.
 DATA_LINKS = {
@@ -138,6 +143,9 @@ class PdiffCLI(LightningCLI):
         if not self._checkpointing:
             self._trainer_config()["enable_checkpointing"] = False  # as given, in the saved config.yaml
             self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, ModelCheckpoint)]
+        if wants_plain_progress() and os.environ.get("PDIFF_PROGRESS") != "bar":
+            self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, ProgressBar)]
+            self.trainer.callbacks.append(PlainProgress())
         if not self.trainer.loggers:  # `trainer.logger: false`: nothing to monitor the learning rate into
             self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, LearningRateMonitor)]
 
@@ -154,6 +162,10 @@ def build_cli(args: Sequence[str] | None = None, run: bool = True, exit_on_error
         exit_on_error: Print jsonargparse's usage and error and exit on a parse error (as LightningCLI does);
             False raises ``argparse.ArgumentError`` instead (``pdiff`` prints it on one line).
     """
+    # Lightning's own use of torch's deprecated `LeafSpec` (torch 2.13) warns on every fit: not ours to act on, so
+    # silenced at that one source module and nowhere else.
+    warnings.filterwarnings("ignore", message=r".*LeafSpec.*is deprecated", category=FutureWarning,
+                            module=r"lightning\.pytorch\.utilities\._pytree")
     if not exit_on_error:
         # "Seed set to N" would come before a one-line error; the seed is in the run's config.yaml anyway.
         logging.getLogger("lightning.fabric.utilities.seed").setLevel(logging.WARNING)

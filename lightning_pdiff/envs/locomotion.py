@@ -1,9 +1,10 @@
 """Feet-contact locomotion environments on current Brax.
 
 The behaviour descriptor of an episode is, for each foot, the fraction of steps (up to the first ``done``) in
-which that foot touches something: the measure PPGA and QDax use. Brax envs are built with ``debug=True`` so the
-pipeline state carries the contact set; a foot touches when some contact involving its link has a non-positive
-distance.
+which that foot touches something: the measure PPGA and QDax use. A foot touches when some contact involving its link
+has a non-positive distance. The contact set is computed once per env step, from the state after the step, with
+Brax's own ``brax.contact.get``: what ``debug=True`` would store, without Brax's ``debug=True`` computing it again
+after every physics sub-step (4 per env step on walker2d), which cost 12% of a rollout.
 
 :data:`ENV_SPECS` holds the facts about each env (measure size, feet links, observation and action sizes on
 Brax 0.14, QD-score offset); :func:`make_env` builds a :class:`LocomotionEnv`, a thin functional wrapper with
@@ -137,17 +138,16 @@ def import_brax_envs() -> Any:
     return brax_envs
 
 
-def foot_contact(pipeline_state: Any, feet: tuple[int, ...]) -> jax.Array:
-    """Which feet touch something in a Brax pipeline state.
+def foot_contact(contact: Any, feet: tuple[int, ...]) -> jax.Array:
+    """Which feet touch something, from a Brax contact set.
 
     Args:
-        pipeline_state: A Brax pipeline state built with ``debug=True`` (has ``contact``).
+        contact: A ``brax.base.Contact`` (``link_idx``, ``dist``), e.g. from ``brax.contact.get(sys, x)``.
         feet: Link indices of the feet.
 
     Returns:
         ``(len(feet),)`` bool.
     """
-    contact = pipeline_state.contact
     touching = contact.dist <= 0
     links = contact.link_idx[1]
     return jnp.stack([jnp.any((links == foot) & touching) for foot in feet])
@@ -189,9 +189,10 @@ class LocomotionEnv:
             # (the README's "Installing" section), so repeating it in every run and test only hides other warnings.
             warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
             try:
-                self.brax_env = brax_envs.get_environment(name, backend=backend, debug=True, **brax_kwargs)
+                self.brax_env = brax_envs.get_environment(name, backend=backend, **brax_kwargs)
                 # Shapes only: Brax's own `observation_size` runs an eager, op-by-op reset (~20 s on CPU).
                 self._state_shape = jax.eval_shape(self.brax_env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+                self._contact_shape = jax.eval_shape(self.contact, self._state_shape.pipeline_state.x)
             except TypeError:
                 raise  # a bad keyword argument of the caller's, not an install problem
             except Exception as e:  # noqa: BLE001 - e.g. mujoco 4.1's MjModel without geom_solmix
@@ -209,8 +210,10 @@ class LocomotionEnv:
 
     @property
     def state_bytes(self) -> int:
-        """Bytes of one env state (pipeline state with contacts included)."""
-        return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(self._state_shape)))
+        """Bytes of one env state and its contact set (what a ``debug=True`` Brax state holds; the evaluator's chunk
+        size is derived from it, so it stays the figure the archives were generated with)."""
+        leaves = jax.tree.leaves((self._state_shape, self._contact_shape))
+        return int(sum(x.size * x.dtype.itemsize for x in leaves))
 
     @property
     def action_dim(self) -> int:
@@ -236,7 +239,13 @@ class LocomotionEnv:
             The next Brax ``State`` and the ``(measure_dim,)`` bool feet contacts of that state.
         """
         nxt = self.brax_env.step(state, jnp.clip(action, -1.0, 1.0))
-        return nxt, foot_contact(nxt.pipeline_state, self.spec.feet)
+        return nxt, foot_contact(self.contact(nxt.pipeline_state.x), self.spec.feet)
+
+    def contact(self, x: Any) -> Any:
+        """The contact set of link transforms ``x`` (``brax.contact.get``; what Brax's ``debug=True`` stores)."""
+        from brax import contact
+
+        return contact.get(self.brax_env.sys, x)
 
 
 def make_env(
