@@ -38,7 +38,7 @@ STEPS_PER_EPOCH = math.ceil((N_ELITES - math.ceil(N_ELITES * VAL_FRACTION)) / BA
 ROLLOUT_METRICS = (
     "reward_ratio", "measure_js_divergence", "mean_error_in_measure", "qd_score", "original_qd_score",
     "nonfinite_policies", "coverage", "original_coverage", "qd_ratio", "qd_ratio_pyribs", "coverage_ratio",
-    "original_mean_error_in_measure",
+    "original_mean_error_in_measure", "cell_hit_rate",
 )
 #: Generous on 2 busy cores: a process spends ~20 s importing and loading the compiled rollout.
 TIMEOUT_S = 420

@@ -21,7 +21,8 @@ def test_lines_come_every_n_epochs_and_min_seconds_whichever_is_rarer(monkeypatc
     monkeypatch.setattr(progress.time, "monotonic", lambda: clock["t"])
     out = io.StringIO()
     cb = PlainProgress(every_n_epochs=2, min_seconds=30, stream=out)
-    metrics = {"train/loss": torch.tensor(0.25), "val/loss": torch.tensor(0.5), "rollout/qd_ratio": torch.tensor(0.9),
+    metrics = {"train/loss": torch.tensor(0.25), "train/loss_step": torch.tensor(0.3),
+               "train/loss_epoch": torch.tensor(0.25), "val/loss": torch.tensor(0.5), "rollout/qd_ratio": torch.tensor(0.9),
                "rollout/qd_score": torch.tensor(1e6), "lr-Adam": torch.tensor(1e-3)}
     cb.on_train_start(_trainer(0, 0, metrics), None)
     printed = []
@@ -36,7 +37,7 @@ def test_lines_come_every_n_epochs_and_min_seconds_whichever_is_rarer(monkeypatc
     assert lines[0].startswith("fit started: epoch 0, step 0, 10 epochs")
     assert lines[1].startswith("epoch 3/10  step 39  1.3 steps/s")  # 39 steps in 30 s
     assert "train/loss 0.25" in lines[1] and "val/loss 0.5" in lines[1] and "rollout/qd_ratio 0.9" in lines[1]
-    assert "qd_score" not in lines[1] and "lr-Adam" not in lines[1]
+    assert "qd_score" not in lines[1] and "lr-Adam" not in lines[1] and "_step" not in lines[1] and "_epoch" not in lines[1]
 
 
 def test_only_rank_zero_prints():

@@ -46,7 +46,7 @@ def test_the_originals_reconstruct_themselves_exactly(tiny_models):
     archive = load_archive(tiny_models["archive"])
     report, results = reconstruction_report(Identity(), archive, seeds=(0,), settings=SETTINGS, show_progress=False)
     # Same policies, same reset keys, same compiled batch shape: every ratio is exactly 1.
-    assert report["qd_ratio"] == report["coverage_ratio"] == report["reward_ratio"] == 1.0
+    assert report["qd_ratio"] == report["coverage_ratio"] == report["reward_ratio"] == report["cell_hit_rate"] == 1.0
     assert report["mean_error_in_measure"] == report["original_mean_error_in_measure"]
     assert report["measure_js_divergence"] == 0.0
     r = results[0]
@@ -241,7 +241,7 @@ def test_the_rollout_callback_logs_what_the_reconstruction_report_gives_on_its_s
     offline = report["per_seed"][0]
 
     expected = {"reward_ratio", "measure_js_divergence", "mean_error_in_measure", "qd_score", "original_qd_score",
-                "qd_ratio", "coverage", "coverage_ratio", "nonfinite_policies"}
+                "qd_ratio", "coverage", "coverage_ratio", "cell_hit_rate", "nonfinite_policies"}
     assert expected <= set(computed) <= set(offline)
     assert set(logged) == set(computed)
     for name, value in computed.items():
@@ -326,3 +326,21 @@ def test_label_accuracy_refuses_labels_it_cannot_score_before_any_rollout(tiny_m
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(hand) in err[0] and "never writes" in err[0]
     assert not (out / "report.json").exists()
+
+
+def test_cell_hit_rate_counts_policies_landing_in_their_originals_cell():
+    from lightning_pdiff.archive import GridSpec
+    from lightning_pdiff.evaluation.fidelity import Rollouts, cell_hit_rate
+
+    grid = GridSpec((10, 10), (0.0, 0.0), (1.0, 1.0))
+    archive = type("A", (), {"grid": grid})()
+    orig_m = np.array([[0.05, 0.05], [0.55, 0.55], [0.95, 0.15], [0.35, 0.75]])
+    # Elite 0 stays in its cell, elite 1 moves one cell (toward the centre of nothing in particular), elite 2 stays,
+    # elite 3's policy is non-finite: 2 hits of 4.
+    gen_m = np.array([[0.06, 0.09], [0.45, 0.55], [0.91, 0.12], [np.nan, np.nan]])
+
+    def rollouts(m, bad):
+        return Rollouts(np.zeros(4), np.zeros(4), m, np.array(bad))
+
+    got = cell_hit_rate(archive, rollouts(orig_m, [False] * 4), rollouts(gen_m, [False, False, False, True]))
+    assert got == 0.5

@@ -75,7 +75,10 @@ class PlainProgress(Callback):
                  f"{steps_per_s:.1f} steps/s"]
         metrics = trainer.callback_metrics
         for key in sorted(metrics):
-            if "loss" in key and not key.startswith("rollout/") and (v := _value(metrics[key])) is not None:
+            # A loss logged on step and epoch appears as `x`, `x_step` and `x_epoch`: show `x` once.
+            duplicate = key.endswith("_step") or (key.endswith("_epoch") and key[: -len("_epoch")] in metrics)
+            if "loss" in key and not key.startswith("rollout/") and not duplicate \
+                    and (v := _value(metrics[key])) is not None:
                 parts.append(f"{key} {v:.4g}")
         for name in ROLLOUT_KEYS:
             if (v := _value(metrics.get(f"rollout/{name}"))) is not None:

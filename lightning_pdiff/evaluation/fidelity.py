@@ -236,7 +236,8 @@ def score_rollouts(archive: Archive, orig: Rollouts, gen: Rollouts) -> Scored:
     env's offset). Metrics: ``qd_score``, ``coverage``, ``original_qd_score``, ``original_coverage``,
     ``qd_ratio`` (PPGA convention where known), ``qd_ratio_pyribs``, ``coverage_ratio``, ``reward_ratio`` (a
     non-finite policy earns 0), ``mean_error_in_measure`` (to the elites' recorded measures),
-    ``original_mean_error_in_measure``, ``measure_js_divergence`` and ``nonfinite_policies``.
+    ``original_mean_error_in_measure``, ``measure_js_divergence``, ``cell_hit_rate`` (:func:`cell_hit_rate`) and
+    ``nonfinite_policies``.
     """
     original, generated = _reconstruct(archive, orig), _reconstruct(archive, gen)
     cmp = compare_reconstructions(generated, original)
@@ -252,9 +253,25 @@ def score_rollouts(archive: Archive, orig: Rollouts, gen: Rollouts) -> Scored:
         "mean_error_in_measure": float(generated.mem) if generated.mem is not None else math.nan,
         "original_mean_error_in_measure": float(original.mem) if original.mem is not None else math.nan,
         "measure_js_divergence": measure_js_divergence(gen.measures, orig.measures),
+        "cell_hit_rate": cell_hit_rate(archive, orig, gen),
         "nonfinite_policies": float(gen.nonfinite.sum()),
     }
     return Scored(metrics, original, generated, orig, gen)
+
+
+def cell_hit_rate(archive: Archive, orig: Rollouts, gen: Rollouts) -> float:
+    """Share of elites whose source policy lands in the grid cell its original lands in, both rolled out with the
+    same reset keys (a non-finite policy misses).
+
+    Unlike coverage, this sees a model that pulls policies toward the archive's centre on a spread-out subset:
+    fifty policies from fifty distant regions never collide in a cell, so their coverage ratio stays near 1 while
+    each one lands in a neighbour of its own cell.
+    """
+    ok = ~(orig.nonfinite | gen.nonfinite) & np.isfinite(gen.measures).all(1) & np.isfinite(orig.measures).all(1)
+    if not ok.any():
+        return 0.0
+    hit = archive.grid.cell_index(gen.measures[ok]) == archive.grid.cell_index(orig.measures[ok])
+    return float(hit.sum() / len(ok))
 
 
 def rollout_and_score(
@@ -325,6 +342,7 @@ def evaluate_seed(
         "noise_floor_qd_ratio": _qd_ratio(floor),
         "noise_floor_coverage_ratio": floor.coverage_ratio,
         "noise_floor_reward_ratio": reward_ratio(noisy.objectives, orig.objectives),
+        "noise_floor_cell_hit_rate": cell_hit_rate(archive, orig, noisy),
         "nonfinite_policies": nonfinite,
     })
     return SeedResult(seed, scored.original, scored.generated, noise, metrics)

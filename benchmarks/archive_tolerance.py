@@ -1,0 +1,227 @@
+"""How accurate must a model be? Every elite perturbed on purpose, scored like a model's reconstruction.
+
+Each row replaces every elite's parameters by a perturbed copy and scores the result with ``pdiff evaluate
+reconstruct``'s protocol (:func:`lightning_pdiff.evaluation.fidelity.reconstruction_report`: fresh reset keys from
+the seed, the originals re-rolled with the same keys, best per cell into the archive's grid, a noise floor from
+a second set of keys). The observation normalisers are kept. Perturbations, at several scales ``s``:
+
+- ``iso``: isotropic noise, ``p + s * std * N(0, 1)`` with ``std`` the per-parameter standard deviation over the
+  archive;
+- ``shrink``: toward the archive mean, ``mean + (1 - s) * (p - mean)``, what a regression to the mean does;
+- ``pca``: noise along the archive's top ``--pca-components`` principal directions (drawn with the archive's
+  own variances along them), rescaled to the same size as ``iso`` at that scale.
+
+A model's reconstructions (``--checkpoint``, a VAE or an LDM) go on the same axes, their error measured with the
+same yardsticks, every one in units of the per-parameter standard deviation:
+
+- ``rms_error``: root mean square of ``(p_hat - p) / std`` over parameters and elites;
+- ``slope``: the least-squares slope of ``(p_hat - mean) / std`` on ``(p - mean) / std`` (1: no pull toward the
+  centre; ``shrink`` at ``s`` has slope ``1 - s``);
+- ``residual``: the RMS of what that slope leaves, ``(p_hat - mean) - slope * (p - mean)``, in std units;
+- ``pca_share``: the share of the error's energy inside the top principal directions.
+
+Written: ``report.json`` (one row per perturbation or model: the yardsticks and the reconstruct metrics) and
+``tolerance.png`` (coverage ratio and QD ratio against ``rms_error``, the noise floor as a band). Rollouts of the
+archive's own policies are cached (``--rollout-cache``), so a second run only pays for new rows::
+
+    python benchmarks/archive_tolerance.py --archive data/walker2d_me_25x25.safetensors --episodes 10 \\
+        --out reports/tolerance/walker2d_250
+    python benchmarks/archive_tolerance.py --archive data/walker2d_cma_50x50_t1000.safetensors --episodes 4 \\
+        --out reports/tolerance/walker2d_1000 --checkpoint runs/walker2d_1000/vae/checkpoints/last.ckpt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+DEFAULT_SCALES = {"iso": (0.03, 0.1, 0.3), "shrink": (0.05, 0.1, 0.3), "pca": (0.03, 0.1, 0.3)}
+METRICS = ("coverage_ratio", "qd_ratio", "reward_ratio", "mean_error_in_measure", "cell_hit_rate",
+           "noise_floor_coverage_ratio", "noise_floor_qd_ratio", "noise_floor_cell_hit_rate")
+
+
+class ArchiveGeometry:
+    """Per-parameter mean and std of an archive's parameters, and its top principal directions (in std units)."""
+
+    def __init__(self, params: np.ndarray, components: int) -> None:
+        p = np.asarray(params, np.float64)
+        self.mean = p.mean(0)
+        self.std = np.maximum(p.std(0), 1e-8)
+        z = (p - self.mean) / self.std
+        k = int(min(components, len(p) - 1))
+        # Principal directions from the N x N Gram matrix (N elites << P parameters).
+        eigval, eigvec = np.linalg.eigh(z @ z.T)
+        order = np.argsort(eigval)[::-1][:k]
+        sv = np.sqrt(np.clip(eigval[order], 1e-30, None))
+        self.basis = (eigvec[:, order] / sv).T @ z  # (k, P), orthonormal rows
+        self.sd_along = sv / np.sqrt(len(p))  # the archive's spread along each direction, std units
+
+    def yardsticks(self, original: np.ndarray, rebuilt: np.ndarray) -> dict[str, float]:
+        """The error of ``rebuilt`` against ``original`` in std units (module docstring)."""
+        x = (np.asarray(original, np.float64) - self.mean) / self.std
+        y = (np.asarray(rebuilt, np.float64) - self.mean) / self.std
+        err = y - x
+        slope = float((x * y).sum() / max((x * x).sum(), 1e-30))
+        inside = err @ self.basis.T
+        return {
+            "rms_error": float(np.sqrt(np.mean(err**2))),
+            "slope": slope,
+            "residual": float(np.sqrt(np.mean((y - slope * x) ** 2))),
+            "pca_share": float((inside**2).sum() / max((err**2).sum(), 1e-30)),
+        }
+
+
+class Perturbed:
+    """A :class:`~lightning_pdiff.models.protocols.PolicySource` that perturbs each elite (module docstring)."""
+
+    def __init__(self, kind: str, scale: float, geometry: ArchiveGeometry, seed: int = 0) -> None:
+        if kind not in DEFAULT_SCALES:
+            raise ValueError(f"unknown perturbation {kind!r}; choose from {sorted(DEFAULT_SCALES)}")
+        self.kind, self.scale, self.g, self.seed = kind, float(scale), geometry, int(seed)
+        self.rebuilt: list[np.ndarray] = []
+
+    def perturb(self, params: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        g, s = self.g, self.scale
+        p = params.astype(np.float64)
+        if self.kind == "shrink":
+            return g.mean + (1.0 - s) * (p - g.mean)
+        if self.kind == "iso":
+            return p + s * g.std * rng.standard_normal(p.shape)
+        z = (rng.standard_normal((len(p), len(g.sd_along))) * g.sd_along) @ g.basis
+        z *= s / np.sqrt(np.mean(z**2, axis=1, keepdims=True))  # same RMS size as iso at this scale
+        return p + z * g.std
+
+    @torch.no_grad()
+    def make_policies(self, elites: Mapping[str, Any], seed: int = 0) -> tuple[torch.Tensor, ...]:
+        rng = np.random.default_rng([self.seed, seed, len(self.rebuilt)])
+        params = elites["params"].cpu().numpy()
+        out = self.perturb(params, rng).astype(np.float32)
+        self.rebuilt.append(out)
+        return torch.from_numpy(out), elites["obs_mean"].float().cpu(), elites["obs_var"].float().cpu()
+
+
+class Recorded:
+    """A model's :class:`PolicySource`, keeping what it made (to measure its error like a perturbation's)."""
+
+    def __init__(self, source: Any) -> None:
+        self.source = source
+        self.rebuilt: list[np.ndarray] = []
+
+    def make_policies(self, elites: Mapping[str, Any], seed: int = 0) -> tuple[torch.Tensor, ...]:
+        out = self.source.make_policies(elites, seed)
+        self.rebuilt.append(out[0].detach().cpu().float().numpy())
+        return out
+
+
+def run_row(name: str, source: Any, archive: Any, geometry: ArchiveGeometry, settings: Any, seed: int,
+            cache: Any) -> dict[str, Any]:
+    from lightning_pdiff.evaluation.fidelity import reconstruction_report
+
+    t0 = time.perf_counter()
+    report, _ = reconstruction_report(source, archive, seeds=(seed,), settings=settings, show_progress=False,
+                                      cache=cache)
+    row = {"name": name, **{m: report[m] for m in METRICS}, "seconds": round(time.perf_counter() - t0, 1)}
+    row.update(geometry.yardsticks(archive.params, np.concatenate(source.rebuilt)))
+    return row
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--archive", required=True)
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--kinds", nargs="+", default=list(DEFAULT_SCALES), choices=list(DEFAULT_SCALES))
+    p.add_argument("--scales", type=float, nargs="+", help="the same scales for every kind (default: per kind)")
+    p.add_argument("--pca-components", type=int, default=64)
+    p.add_argument("--checkpoint", nargs="*", default=[], help="VAE or LDM checkpoints to put on the same axes")
+    p.add_argument("--rollout-cache", default=None, help="folder (default: the rollout cache's own default)")
+    p.add_argument("--out", required=True)
+    ns = p.parse_args(argv)
+
+    from lightning_pdiff.archive import load_archive
+    from lightning_pdiff.evaluation.fidelity import RolloutSettings
+    from lightning_pdiff.evaluation.rollout_cache import RolloutCache, default_cache_dir
+
+    archive = load_archive(ns.archive)
+    geometry = ArchiveGeometry(archive.params, ns.pca_components)
+    settings = RolloutSettings(num_episodes=ns.episodes)
+    cache = RolloutCache(ns.rollout_cache or default_cache_dir())
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report_path = out / "report.json"
+    done = json.loads(report_path.read_text())["rows"] if report_path.exists() else []
+    have = {r["name"] for r in done}
+    rows = list(done)
+
+    jobs: list[tuple[str, Any]] = []
+    for kind in ns.kinds:
+        for s in ns.scales or DEFAULT_SCALES[kind]:
+            jobs.append((f"{kind} {s:g}", lambda kind=kind, s=s: Perturbed(kind, s, geometry, ns.seed)))
+    for ckpt in ns.checkpoint:
+        jobs.append((f"model {ckpt}", lambda ckpt=ckpt: Recorded(_model_source(ckpt))))
+    for name, make in jobs:
+        if name in have:
+            continue
+        row = run_row(name, make(), archive, geometry, settings, ns.seed, cache)
+        rows.append(row)
+        print(f"{name:40s} rms_error {row['rms_error']:.3f} slope {row['slope']:.3f} residual {row['residual']:.3f} "
+              f"pca_share {row['pca_share']:.2f} | coverage_ratio {row['coverage_ratio']:.3f} qd_ratio "
+              f"{row['qd_ratio']:.3f} reward_ratio {row['reward_ratio']:.3f} cell_hit_rate {row['cell_hit_rate']:.3f} | noise floor "
+              f"{row['noise_floor_coverage_ratio']:.3f} ({row['seconds']} s)", flush=True)
+        report = {"archive": str(ns.archive), "elites": len(archive), "episode_length": archive.env.episode_length,
+                  "episodes": ns.episodes, "seed": ns.seed, "pca_components": ns.pca_components, "rows": rows}
+        report_path.write_text(json.dumps(report, indent=1))
+    _plot(rows, archive, out / "tolerance.png")
+    print(report_path)
+    return report_path
+
+
+def _model_source(checkpoint: str) -> Any:
+    """The policy source ``pdiff evaluate reconstruct`` uses for a checkpoint (an LDM samples with its defaults)."""
+    from lightning_pdiff.models.loading import load_model
+
+    return load_model(checkpoint).model
+
+
+def _plot(rows: list[dict[str, Any]], archive: Any, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    floor = np.mean([r["noise_floor_coverage_ratio"] for r in rows])
+    for ax, metric in zip(axes, ("coverage_ratio", "qd_ratio")):
+        for kind, marker in (("iso", "o-"), ("shrink", "s-"), ("pca", "^-")):
+            pts = sorted((r["rms_error"], r[metric]) for r in rows if r["name"].startswith(kind + " "))
+            if pts:
+                ax.plot(*zip(*pts), marker, label=kind)
+        for r in rows:
+            if r["name"].startswith("model "):
+                ax.plot(r["rms_error"], r[metric], "k*", markersize=12)
+                ax.annotate(Path(r["name"][6:]).parent.parent.name or r["name"][6:], (r["rms_error"], r[metric]),
+                            fontsize=8, xytext=(4, 4), textcoords="offset points")
+        ax.axhline(floor if metric == "coverage_ratio" else np.mean([r["noise_floor_qd_ratio"] for r in rows]),
+                   color="grey", ls=":", label="noise floor")
+        ax.axhline(0.9, color="red", ls="--", lw=0.8, label="0.9")
+        ax.set_xscale("log")
+        ax.set_xlabel("RMS parameter error (per-parameter std units)")
+        ax.set_ylabel(metric.replace("_", " "))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{Path(str(archive.metadata.get('name', ''))).name or archive.env.name}: {len(archive)} elites, "
+                 f"T={archive.env.episode_length}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""The yardsticks of benchmarks/archive_tolerance.py: each perturbation measures as what it is."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tol():
+    spec = importlib.util.spec_from_file_location("archive_tolerance", ROOT / "benchmarks" / "archive_tolerance.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def params():
+    # 200 "elites" of 500 parameters spread along 5 directions, plus a little isotropic spread.
+    rng = np.random.default_rng(0)
+    return (rng.standard_normal((200, 5)) @ rng.standard_normal((5, 500)) * 0.1
+            + 0.01 * rng.standard_normal((200, 500)) + rng.standard_normal(500)).astype(np.float32)
+
+
+def _rebuilt(tol, params, kind, scale, components=5):
+    g = tol.ArchiveGeometry(params, components)
+    src = tol.Perturbed(kind, scale, g, seed=0)
+    elites = {"params": torch.from_numpy(params), "obs_mean": torch.zeros(len(params), 3),
+              "obs_var": torch.ones(len(params), 3)}
+    out = src.make_policies(elites, seed=0)
+    assert out[0].shape == params.shape and torch.equal(out[1], elites["obs_mean"])  # normalisers are kept
+    return g.yardsticks(params, np.concatenate(src.rebuilt))
+
+
+def test_shrinkage_has_slope_one_minus_s_and_no_residual(tol, params):
+    y = _rebuilt(tol, params, "shrink", 0.1)
+    assert y["slope"] == pytest.approx(0.9, abs=1e-4) and y["residual"] < 1e-3
+
+
+def test_isotropic_noise_has_its_size_and_keeps_the_slope(tol, params):
+    y = _rebuilt(tol, params, "iso", 0.1)
+    assert y["rms_error"] == pytest.approx(0.1, rel=0.02) and y["slope"] == pytest.approx(1.0, abs=0.01)
+    assert y["pca_share"] < 0.05  # 5 of 500 directions
+
+
+def test_principal_direction_noise_stays_inside_them_at_the_same_size(tol, params):
+    y = _rebuilt(tol, params, "pca", 0.1)
+    assert y["rms_error"] == pytest.approx(0.1, rel=1e-3) and y["pca_share"] > 0.999
