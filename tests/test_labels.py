@@ -61,6 +61,37 @@ def test_an_archive_gets_balanced_words_and_many_distinct_labels():
     assert label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches)[0] == labels
 
 
+def test_the_coarse_level_has_speed_terciles_and_no_posture(tmp_path):
+    import dataclasses
+    import json
+
+    from lightning_pdiff.qd.labels import read_thresholds
+
+    rng = np.random.default_rng(0)
+    n = 1000
+    measures = rng.uniform(0.0, 1.0, (n, 2))
+    speeds = rng.uniform(-0.5, 3.0, n)
+    lengths = np.where(rng.random(n) < 0.1, 100.0, 1000.0)
+    heights, pitches = rng.normal(1.15, 0.05, n), rng.normal(-0.1, 0.2, n)
+    fine, fine_classes, _ = label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches)
+    labels, classes, t = label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches,
+                                          LabelThresholds(level="coarse"))
+    assert t.level == "coarse" and len(t.speed_edges) == 2 and t.height_edges == t.pitch_edges == ()
+    assert all(c.height == c.pitch == "" for c in classes)
+    standing_forward = [c for c, ln, s in zip(classes, lengths, speeds) if ln == 1000 and s > 0.1]
+    counts = [sum(c.speed == w for c in standing_forward) for w in ("slowly", "", "quickly")]
+    assert max(counts) - min(counts) <= 0.05 * len(standing_forward)  # terciles
+    assert len(set(classes)) < len(set(fine_classes))  # fewer, broader classes
+    assert all(behaviour_of("walker2d", s) == c for s, c in zip(labels, classes))
+    # The thresholds file records the level, and reads back with it.
+    path = tmp_path / "x.thresholds.json"
+    path.write_text(json.dumps(dataclasses.asdict(t)))
+    assert read_thresholds(path) == t
+    path.write_text(json.dumps({**dataclasses.asdict(t), "level": "medium"}))
+    with pytest.raises(ValueError, match="not a label thresholds file"):
+        read_thresholds(path)
+
+
 def test_hand_written_labels_propagate_to_the_nearest_elite():
     measures = np.array([[0.0, 0.0], [0.1, 0.0], [0.9, 0.9], [1.0, 1.0], [0.45, 0.4]])
     out = propagate_labels(measures, {0: "stand still", 3: "run on both feet"})

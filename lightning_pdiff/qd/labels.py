@@ -20,6 +20,11 @@ A label describes a *behaviour class*, :class:`Behaviour`: five measured feature
 - *posture*: the torso's mean height by terciles ("crouched" / - / "upright") and its mean pitch by terciles
   ("leaning forward" / - / "leaning back"), among the archive's non-falling elites.
 
+Two levels of detail (``level``): ``fine``, all of the above (on the 1000-step walker2d archive, 167 classes, and
+29% of the archive's own elites miss their label when re-rolled), and ``coarse``, closer to the paper's
+hand-written labels: direction, speed by *terciles* ("slowly", -, "quickly") and gait, no posture. The level is
+recorded in the thresholds file (``speed_edges`` has 4 numbers for fine, 2 for coarse), so scoring reads it back.
+
 Each class has three paraphrases (``TEMPLATES``), e.g. "quickly hop forward on the left foot, crouched",
 "hopping forward on the left foot quickly, crouched" and "move forward quickly by hopping on the left foot,
 crouched"; an elite gets one of them (fixed by its index), so a text encoder sees several phrasings of each
@@ -49,6 +54,10 @@ FOOT_NAMES: dict[str, tuple[str, ...]] = {
 }
 
 SPEEDS = ("very slowly", "slowly", "", "quickly", "very quickly")
+#: The speed words of the coarse level (terciles).
+COARSE_SPEEDS = ("slowly", "", "quickly")
+#: The levels of detail of a label (module docstring).
+LEVELS = ("fine", "coarse")
 HEIGHTS = ("crouched", "", "upright")
 PITCHES = ("leaning forward", "", "leaning back")
 DIRECTIONS = ("forward", "backward", "in place")
@@ -78,6 +87,16 @@ class LabelThresholds:
     height_edges: tuple[float, ...] = ()
     #: Torso pitch tercile edges (2 numbers, radians, positive nose down).
     pitch_edges: tuple[float, ...] = ()
+    #: ``"fine"`` (speed quintiles and posture) or ``"coarse"`` (speed terciles, no posture).
+    level: str = "fine"
+
+    def __post_init__(self) -> None:
+        if self.level not in LEVELS:
+            raise ValueError(f"label level must be one of {LEVELS}, got {self.level!r}")
+
+    @property
+    def speed_words(self) -> tuple[str, ...]:
+        return COARSE_SPEEDS if self.level == "coarse" else SPEEDS
 
 
 @dataclasses.dataclass(frozen=True, order=True)
@@ -139,8 +158,9 @@ def classify(env: str, measures: Sequence[float], speed: float, length_fraction:
         return FALL_OVER  # too short an episode to say how it moved
     fall = FALLS[1] if length_fraction < t.fall_fraction else ""
     direction = "in place" if abs(speed) < t.still_speed else ("forward" if speed > 0 else "backward")
-    adverb = _bin(speed, t.speed_edges, SPEEDS) if direction == "forward" else ""
-    posture = ("", "") if fall else (_bin(height, t.height_edges, HEIGHTS), _bin(pitch, t.pitch_edges, PITCHES))
+    adverb = _bin(speed, t.speed_edges, t.speed_words) if direction == "forward" else ""
+    posture = ("", "") if fall or t.level == "coarse" else (_bin(height, t.height_edges, HEIGHTS),
+                                                            _bin(pitch, t.pitch_edges, PITCHES))
     return Behaviour(fall, direction, adverb, _gait(m, t), *posture)
 
 
@@ -189,9 +209,11 @@ def _vocabulary_cached(env: str) -> dict[str, Behaviour]:
 
 def fit_thresholds(speeds: np.ndarray, length_fraction: np.ndarray, heights: np.ndarray, pitches: np.ndarray,
                    t: LabelThresholds | None = None) -> LabelThresholds:
-    """The archive's quantile edges: speed quintiles of non-falling forward movers, height and pitch terciles of
-    non-falling elites (edges already set in ``t`` are kept)."""
+    """The archive's quantile edges: speed quintiles (terciles at the coarse level) of non-falling forward movers,
+    height and pitch terciles of non-falling elites (none at the coarse level; edges already set in ``t`` are
+    kept)."""
     t = t or LabelThresholds()
+    coarse = t.level == "coarse"
     standing = np.asarray(length_fraction) >= t.fall_fraction
     moving = np.asarray(speeds)[standing & (np.asarray(speeds) > t.still_speed)]
 
@@ -201,9 +223,9 @@ def fit_thresholds(speeds: np.ndarray, length_fraction: np.ndarray, heights: np.
 
     return dataclasses.replace(
         t,
-        speed_edges=t.speed_edges or edges(moving, [0.2, 0.4, 0.6, 0.8]),
-        height_edges=t.height_edges or edges(np.asarray(heights)[standing], [1 / 3, 2 / 3]),
-        pitch_edges=t.pitch_edges or edges(np.asarray(pitches)[standing], [1 / 3, 2 / 3]),
+        speed_edges=t.speed_edges or edges(moving, [1 / 3, 2 / 3] if coarse else [0.2, 0.4, 0.6, 0.8]),
+        height_edges=() if coarse else t.height_edges or edges(np.asarray(heights)[standing], [1 / 3, 2 / 3]),
+        pitch_edges=() if coarse else t.pitch_edges or edges(np.asarray(pitches)[standing], [1 / 3, 2 / 3]),
     )
 
 
@@ -226,7 +248,11 @@ def read_thresholds(path: str | Path) -> LabelThresholds:
     names = {f.name for f in dataclasses.fields(LabelThresholds)}
     if not isinstance(data, dict) or not data or set(data) - names:
         raise ValueError(f"{path}: not a label thresholds file (expected the keys {sorted(names)})")
-    return LabelThresholds(**{k: tuple(v) if isinstance(v, list) else float(v) for k, v in data.items()})
+    try:
+        return LabelThresholds(**{k: tuple(v) if isinstance(v, list) else (v if k == "level" else float(v))
+                                  for k, v in data.items()})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a label thresholds file ({e})") from e
 
 
 def label_behaviours(env: str, measures: np.ndarray, speeds: np.ndarray, lengths: np.ndarray, episode_length: int,
@@ -287,7 +313,7 @@ def rollout_features(archive: Any, episodes: int = 4, batch_size: int = 64, seed
 
 
 def label_archive(archive: Any, episodes: int = 4, batch_size: int = 64, seed: int = 0,
-                  thresholds: LabelThresholds | None = None) -> tuple[list[str], LabelThresholds]:
+                  thresholds: LabelThresholds | None = None, level: str = "fine") -> tuple[list[str], LabelThresholds]:
     """Roll out every elite (its own normaliser, the archive's env/backend/episode length) and label it.
 
     Args:
@@ -296,7 +322,9 @@ def label_archive(archive: Any, episodes: int = 4, batch_size: int = 64, seed: i
         batch_size: Policies per compiled evaluator call.
         seed: Reset-key seed (used for every elite).
         thresholds: Cut-offs (quantile edges computed from the archive by default).
+        level: ``"fine"`` or ``"coarse"`` (module docstring); ignored when ``thresholds`` is given.
     """
+    thresholds = thresholds or LabelThresholds(level=level)
     f = rollout_features(archive, episodes, batch_size, seed)
     labels, _, t = label_behaviours(archive.env.name, f["measures"], f["speeds"], f["lengths"],
                                     archive.env.episode_length, f["heights"], f["pitches"], thresholds)
