@@ -121,6 +121,51 @@ def test_text_encoder_receives_gradients_through_the_diffusion_loss():
     assert text.encoder.shared.weight.grad is not None and text.encoder.shared.weight.grad.abs().sum() > 0
 
 
+def test_a_frozen_text_encoder_gets_no_gradients_and_encodes_each_label_once():
+    torch.manual_seed(0)
+    text = TextConditioner(d_cond=16, encoder_config=TINY_T5, freeze=True)
+    unet = ConditionalUNet(4, 4, model_channels=8, channel_mult=(1, 2), num_heads=2, d_cond=16, norm_groups=4)
+    for p in (unet.out[-1].weight, unet.mid_attn.proj_out.weight):
+        torch.nn.init.normal_(p, std=0.2)
+    model = LatentDiffusion(unet, text, DDPMScheduler(100), cond_dropout=0.0).train()
+    assert not text.encoder.training and not any(p.requires_grad for p in text.encoder.parameters())
+    calls = []
+    text.encoder.register_forward_hook(lambda *args: calls.append(1))
+    labels = ["walk", "run fast", "walk", "hop"]
+    loss = model.loss(torch.randn(4, 4, 4, 4), labels, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert all(p.grad is None for p in text.encoder.parameters())
+    assert text.proj.weight.grad is not None and text.proj.weight.grad.abs().sum() > 0
+    assert len(calls) == 3  # three distinct labels, each encoded once
+    again = text(["hop", "walk"])
+    assert len(calls) == 3  # served from the cache
+    # A cached label is what the encoder gives it alone, wherever it sits in a batch.
+    ids, mask = text.tokenize(["hop"])
+    with torch.no_grad():
+        alone = text.proj(text.encoder(input_ids=ids, attention_mask=mask).last_hidden_state)
+    n = int(mask.sum())
+    assert int(again.mask[0].sum()) == n
+    torch.testing.assert_close(again.tokens[0, :n], alone[0])
+
+
+def test_text_lr_zero_freezes_the_encoder_and_leaves_it_out_of_the_optimizer(tiny_models):
+    from conftest import TINY_UNET
+
+    from lightning_pdiff.models.ldm import LatentDiffusionModule
+
+    def encoder_params_in_optimizer(text_lr):
+        m = LatentDiffusionModule(str(tiny_models["vae"]), conditioning="text", text_encoder_config=TINY_T5,
+                                  text_lr=text_lr, lr_schedule="constant", **TINY_UNET)
+        opt = m.configure_optimizers()
+        opt = opt["optimizer"] if isinstance(opt, dict) else opt
+        ids = {id(p) for g in opt.param_groups for p in g["params"]}
+        return m.conditioner.freeze, sum(id(p) in ids for p in m.conditioner.encoder.parameters())
+
+    assert encoder_params_in_optimizer(0.0) == (True, 0)
+    frozen, n = encoder_params_in_optimizer(1e-4)
+    assert not frozen and n > 0
+
+
 def test_text_encoders_load_from_local_folders(tmp_path):
     from transformers import BertConfig, BertModel, BertTokenizer, ByT5Tokenizer, T5Config, T5EncoderModel
 

@@ -396,6 +396,9 @@ class TextConditioner(Conditioner):
         encoder_config: Keyword arguments of a ``T5Config`` for a random encoder instead of ``encoder``
             (``vocab_size`` must be at least 384 for the byte tokenizer).
         local_files_only: Load ``encoder`` without touching the network.
+        freeze: Keep the encoder as loaded: no gradients, always in eval mode (no dropout), and each distinct label
+            encoded once, alone, and cached (:meth:`frozen_hidden`), so a training step costs what a measure step
+            costs (an archive has a few hundred distinct labels). Only ``proj`` learns.
     """
 
     batch_key: ClassVar[str] = "label"
@@ -407,6 +410,7 @@ class TextConditioner(Conditioner):
         max_length: int = 64,
         encoder_config: dict[str, Any] | None = None,
         local_files_only: bool = False,
+        freeze: bool = False,
     ) -> None:
         super().__init__(d_cond)
         if encoder_config is not None:
@@ -420,6 +424,18 @@ class TextConditioner(Conditioner):
         self.hidden_size = int(self.encoder.config.hidden_size)
         self.proj = nn.Linear(self.hidden_size, d_cond)
         self._carried: dict[str, Any] | None = None
+        self.freeze = bool(freeze)
+        #: Frozen encoder: label -> its last hidden state ``(L_label, hidden)`` on the CPU.
+        self._hidden: dict[str, torch.Tensor] = {}
+        if self.freeze:
+            self.encoder.requires_grad_(False)
+            self.encoder.eval()
+
+    def train(self, mode: bool = True) -> TextConditioner:
+        super().train(mode)
+        if self.freeze:
+            self.encoder.eval()  # a frozen encoder never drops out
+        return self
 
     # The encoder's config and tokenizer files travel in the module's state (the weights are parameters), so a
     # checkpoint rebuilds the encoder offline, without the folder or hub id it was trained from
@@ -454,6 +470,7 @@ class TextConditioner(Conditioner):
                                       error_msgs)
         if not had and key in missing_keys:
             missing_keys.remove(key)
+        self._hidden.clear()  # new encoder weights: cached hidden states are stale
 
     def tokenize(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """``(input_ids (B, L), attention_mask (B, L))`` padded to the batch's longest text, on this device."""
@@ -466,6 +483,31 @@ class TextConditioner(Conditioner):
 
     def forward(self, conditions: Sequence[str]) -> Condition:
         """``B`` labels -> tokens ``(B, L, d_cond)`` and mask ``(B, L)``."""
+        if self.freeze:
+            hidden, mask = self.frozen_hidden(conditions)
+            return Condition(self.proj(hidden), mask)
         input_ids, attention_mask = self.tokenize(conditions)
         hidden = self.encoder(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
         return Condition(self.proj(hidden), attention_mask.bool())
+
+    @torch.no_grad()
+    def frozen_hidden(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frozen encoder's ``(hidden (B, L, hidden_size), mask (B, L))``, padded to the batch's longest label.
+
+        Each label is encoded alone (so its hidden state does not depend on the batch it comes in) the first time
+        it is seen, and served from the cache after that.
+        """
+        if isinstance(texts, str) or not all(isinstance(t, str) for t in texts):
+            raise TypeError("texts must be a sequence of strings")
+        for text in dict.fromkeys(t for t in texts if t not in self._hidden):
+            ids, mask = self.tokenize([text])
+            self._hidden[text] = self.encoder(input_ids=ids, attention_mask=mask).last_hidden_state[0].float().cpu()
+        states = [self._hidden[t] for t in texts]
+        length = max(h.shape[0] for h in states)
+        hidden = torch.zeros(len(states), length, self.hidden_size)
+        mask = torch.zeros(len(states), length, dtype=torch.bool)
+        for i, h in enumerate(states):
+            hidden[i, : h.shape[0]] = h
+            mask[i, : h.shape[0]] = True
+        dtype = self.proj.weight.dtype
+        return hidden.to(self.device, dtype), mask.to(self.device)
