@@ -173,8 +173,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
         rows.append(row)
         print(f"{name:40s} rms_error {row['rms_error']:.3f} slope {row['slope']:.3f} residual {row['residual']:.3f} "
               f"pca_share {row['pca_share']:.2f} | coverage_ratio {row['coverage_ratio']:.3f} qd_ratio "
-              f"{row['qd_ratio']:.3f} reward_ratio {row['reward_ratio']:.3f} cell_hit_rate {row['cell_hit_rate']:.3f} | noise floor "
-              f"{row['noise_floor_coverage_ratio']:.3f} ({row['seconds']} s)", flush=True)
+              f"{row['qd_ratio']:.3f} reward_ratio {row['reward_ratio']:.3f} cell_hit_rate {row['cell_hit_rate']:.3f} "
+              f"| noise floor {row['noise_floor_coverage_ratio']:.3f} ({row['seconds']} s)", flush=True)
         report = {"archive": str(ns.archive), "elites": len(archive), "episode_length": archive.env.episode_length,
                   "episodes": ns.episodes, "seed": ns.seed, "pca_components": ns.pca_components, "rows": rows}
         report_path.write_text(json.dumps(report, indent=1))

@@ -209,27 +209,27 @@ def policy_condition(loaded: LoadedModel, measures: Sequence[float] | None = Non
 
 
 def generate_policy(loaded: LoadedModel, condition: Mapping[str, Any], seed: int = 0,
-                    guidance_scale: float | None = None, num_steps: int | None = None) -> GeneratedPolicies:
+                    guidance_scale: float | None = None, num_steps: int | None = None,
+                    sampler: str | None = None) -> GeneratedPolicies:
     """One policy for a :func:`policy_condition` (``None`` settings: the model's)."""
-    kwargs = dict(guidance_scale=guidance_scale, num_steps=num_steps, seed=seed)
+    kwargs = dict(guidance_scale=guidance_scale, num_steps=num_steps, sampler=sampler, seed=seed)
     if "measures" in condition:
         return loaded.model.generate(measures=torch.tensor([condition["measures"]], dtype=torch.float32), **kwargs)
     return loaded.model.generate(texts=[condition["text"]], **kwargs)
 
 
 def policy_metadata(loaded: LoadedModel, condition: Mapping[str, Any], env: Mapping[str, Any], seed: int = 0,
-                    guidance_scale: float | None = None, num_steps: int | None = None) -> dict[str, Any]:
+                    guidance_scale: float | None = None, num_steps: int | None = None,
+                    sampler: str | None = None) -> dict[str, Any]:
     """What a policy file records about how :func:`generate_policy` made the policy."""
     from lightning_pdiff import __version__
 
-    hparams = loaded.model.hparams
     return {
         "env": dict(env),
         "conditioning": loaded.conditioning,
         "condition": dict(condition),
         "seed": seed,
-        "guidance_scale": float(hparams.guidance_scale if guidance_scale is None else guidance_scale),
-        "num_steps": int(hparams.num_sampling_steps if num_steps is None else num_steps),
+        **loaded.model.sampling_settings(guidance_scale, num_steps, sampler),
         "checkpoint": str(Path(loaded.path).resolve()),
         "checkpoint_epoch": loaded.epoch,
         "archive": loaded.archive_path,

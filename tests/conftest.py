@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import pickle
 from pathlib import Path
 
@@ -106,3 +107,22 @@ def tiny_models(tmp_path_factory):
         t.save_checkpoint(d / f"{name}.ckpt")
         paths[name] = d / f"{name}.ckpt"
     return paths
+
+
+@pytest.fixture
+def sampler_calls(monkeypatch) -> list[tuple[int, str]]:
+    """``(num_steps, sampler)`` of every :meth:`LatentDiffusion.sample` call while the test runs (the real
+    sampling still happens)."""
+    from lightning_pdiff.models.ldm.diffusion import LatentDiffusion
+
+    calls: list[tuple[int, str]] = []
+    original = LatentDiffusion.sample
+
+    def spy(self, *args, **kwargs):
+        bound = inspect.signature(original).bind(self, *args, **kwargs)
+        bound.apply_defaults()
+        calls.append((bound.arguments["num_steps"], bound.arguments["sampler"]))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(LatentDiffusion, "sample", spy)
+    return calls

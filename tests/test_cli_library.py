@@ -81,8 +81,10 @@ def test_compression_counts_the_decoder_and_the_diffusion_network(tiny_models):
 
 
 def test_command_modules_do_not_import_each_other():
-    """Shared options come from cli/options.py; only the registries (main, evaluate) name the commands, and
-    quickstart runs the Lightning CLI."""
+    """Shared options come from cli/options.py, and the helpers every command may use (what Ctrl-C kept, a fit's
+    progress lines) from their own modules; only the registries (main, evaluate) name the commands, and quickstart
+    runs the Lightning CLI."""
+    shared = {f"lightning_pdiff.cli.{name}" for name in ("options", "interrupt", "interrupt_fit", "progress")}
     allowed = {"main.py": None, "evaluate.py": None, "quickstart.py": {"lightning_pdiff.cli.lightning"}}
     for path in CLI.glob("*.py"):
         imported = set()
@@ -90,7 +92,7 @@ def test_command_modules_do_not_import_each_other():
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("lightning_pdiff.cli"):
                 imported |= {node.module} if node.module != "lightning_pdiff.cli" else {
                     f"lightning_pdiff.cli.{a.name}" for a in node.names}
-        imported -= {"lightning_pdiff.cli.options"}
+        imported -= shared
         if path.name in allowed:
             assert allowed[path.name] is None or imported <= allowed[path.name], (path.name, imported)
         else:

@@ -173,6 +173,16 @@ def test_the_run_folder_holds_the_checkpoints_and_logs(tiny_archive, tmp_path, m
     assert "measure_dim" not in cli.model.hparams
 
 
+def test_the_logged_hyperparameters_are_the_models_own(tiny_archive, tmp_path, monkeypatch):
+    """TensorBoard's hparams.yaml is the model's ``hparams_initial`` (a copy Lightning takes in
+    save_hyperparameters, before the CLI drops the links a model has no argument for): a VAE has no measure_dim."""
+    monkeypatch.chdir(tmp_path)
+    cli = build_cli(["--config", str(TINY), f"--data.init_args.archive_path={tiny_archive}"], run=False)
+    logged = cli.model.hparams_initial
+    assert logged["obs_dim"] == 17 and "measure_dim" not in logged
+    assert dict(logged) == dict(cli.model.hparams)  # what the checkpoint records
+
+
 def test_the_usual_trainer_switches_turn_the_shared_parts_off(tiny_archive, tmp_path, monkeypatch):
     """``--trainer.enable_checkpointing=false`` writes no checkpoint, ``--trainer.logger=false`` logs nothing (and so
     drops the learning-rate monitor, which Lightning refuses without a logger); the rollouts stay."""

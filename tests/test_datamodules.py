@@ -80,3 +80,18 @@ def test_global_batch_is_divided_across_processes(archive_files):
     dm.trainer = FakeTrainer()
     with pytest.raises(ValueError, match="not divisible"):
         dm.setup("fit")
+
+
+def test_latent_batches_can_leave_the_policies_out(archive_files):
+    """With cached latents the LDM needs no policy from a batch: ``load_policies=False`` never reads one."""
+
+    class Unread:
+        def __getitem__(self, index):
+            raise AssertionError(f"policy {index} was read")
+
+    dm = LatentDataModule(str(archive_files["native"]), batch_size=4, use_labels=True, load_policies=False)
+    dm.setup("fit")
+    dm.archive.params = Unread()
+    batch = next(iter(dm.train_dataloader()))
+    assert {"params", "obs_mean", "obs_var"}.isdisjoint(batch)
+    assert batch["measures"].shape == (4, 2) and len(batch["label"]) == 4 and batch["index"].shape == (4,)

@@ -156,3 +156,14 @@ def test_survivors_only_keeps_just_the_policies_alive_at_the_end(tmp_path):
     assert len(gen.search_archive) >= len(gen.archive)
     with pytest.raises(ValueError, match="needs --algorithm cma_mae"):
         dataclasses.replace(CFG, survivors_only=True)
+
+
+@pytest.mark.parametrize("algorithm, name", [("cma_mae", "CMA-MAE"), ("iso_line", "MAP-Elites (Iso+LineDD)")])
+def test_the_progress_bar_names_the_algorithm(tmp_path, monkeypatch, capsys, algorithm, name):
+    cfg = dataclasses.replace(CFG, algorithm=algorithm, iterations=1)
+    gen = ArchiveGenerator(cfg, tmp_path / "p.safetensors", progress=True)
+    monkeypatch.setattr(gen, "step", lambda: setattr(gen, "iteration", gen.iteration + 1))  # no rollouts
+    monkeypatch.setattr(gen, "save", lambda *a, **k: [])  # writes nothing
+    gen.run()
+    err = capsys.readouterr().err
+    assert f"{name}: 100%" in err and ("MAP-Elites" in err) == (algorithm == "iso_line")

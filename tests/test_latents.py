@@ -48,3 +48,15 @@ def test_cli_reports_json_and_refuses_text_models(tiny_models, capsys):
     assert main(["evaluate", "latents", "--checkpoint", str(tiny_models["ldm_text"])]) == 2
     assert "measure-conditioned" in capsys.readouterr().err
     assert main(["evaluate", "latents", "--checkpoint", str(tiny_models["vae"])]) == 2
+
+
+def test_cli_sampling_options_reach_the_sampler(tiny_models, capsys, sampler_calls):
+    argv = ["evaluate", "latents", "--checkpoint", str(tiny_models["ldm"]), "--json"]
+    assert main([*argv, "--num-steps", "3", "--sampler", "ddim"]) == 0
+    assert sampler_calls == [(3, "ddim")]
+    sampler_calls.clear()
+    assert main(argv) == 0  # the model's own settings (the tiny LDM: 10 DPM-Solver steps)
+    assert sampler_calls == [(10, "dpm_solver")]
+    capsys.readouterr()
+    assert main([*argv, "--num-steps", "0"]) == 2
+    assert "--num-steps must be positive" in capsys.readouterr().err

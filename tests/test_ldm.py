@@ -324,6 +324,17 @@ def test_per_batch_encoding_matches_the_cache(fitted_ldm, ldm_data):
     torch.testing.assert_close(per_batch.batch_latents(batch), model.batch_latents(batch), atol=1e-6, rtol=1e-5)
 
 
+def test_cached_latents_need_no_policies_in_the_batches(fitted_ldm, ldm_data):
+    model, dm, _ = fitted_ldm
+    lean = LatentDataModule(str(ldm_data[0]), batch_size=16, load_policies=False)
+    for with_policies, without in zip(dm.val_dataloader(), lean.val_dataloader()):
+        assert "params" not in without
+        torch.testing.assert_close(model.batch_latents(without), model.batch_latents(with_policies))
+    per_batch = LatentDiffusionModule(str(ldm_data[1]), cache_latents=False, measure_hidden=16, **TINY_UNET)
+    with pytest.raises(ValueError, match="load_policies: true"):
+        per_batch.prepare_latents(lean)
+
+
 def test_text_conditioned_module_trains_its_encoder_with_its_own_learning_rate(ldm_data):
     archive_path, vae_ckpt = ldm_data
     model = LatentDiffusionModule(

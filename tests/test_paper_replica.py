@@ -22,13 +22,10 @@ from lightning_pdiff.data import LatentDataModule, PolicyDataModule
 from lightning_pdiff.models.compression import count_parameters
 from lightning_pdiff.models.ldm import RESEARCH_UNET, Condition, ConditionalUNet, LatentDiffusionModule, SamplingUNet
 from lightning_pdiff.models.ldm.lightning_module import PAPER_SETTINGS as PAPER_LDM
-from lightning_pdiff.models.vae import VAEModule
+from lightning_pdiff.models.vae import VAEModule, research, torch_model
 from lightning_pdiff.models.vae.lightning_module import PAPER_SETTINGS as PAPER_VAE
-from lightning_pdiff.models.vae.torch_model import (
-    PolicyVAE,
-    ResearchGraphHyperNetwork,
-    research_unused_decoder_parameters,
-)
+from lightning_pdiff.models.vae.research import ResearchGraphHyperNetwork, research_unused_decoder_parameters
+from lightning_pdiff.models.vae.torch_model import PolicyVAE, graph_nodes
 from lightning_pdiff.testing.fixtures import make_archive
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -188,6 +185,15 @@ def test_research_decoder_slices_and_tiles_one_predicted_matrix():
         torch.testing.assert_close(tensors["actor_logstd"].view(3, 6), net.vector_head(h[:, 0])[:, :6])
         # Batched: each row is decoded as if alone.
         torch.testing.assert_close(net(z[1:2]), flat[1:2])
+    # Its chain of nodes is the policy graph of the default decoder, without the log-std node.
+    assert net.nodes == [t for t in graph_nodes(spec) if t.kind != "logstd"]
+
+
+def test_replica_names_still_import_from_torch_model():
+    """Configs and code written before the replica had its own file name it through torch_model."""
+    names = [n for n in vars(research) if n.startswith(("Research", "research_", "RESEARCH_"))]
+    assert len(names) == 7
+    assert all(getattr(torch_model, n) is getattr(research, n) for n in names)
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from lightning_pdiff.cli.main import main
 from lightning_pdiff.evaluation.report_merge import merge_reports, read_report
 
 
@@ -40,3 +41,55 @@ def test_reports_of_different_evaluations_or_repeated_seeds_do_not_merge(tmp_pat
     bad.write_text("{}")
     with pytest.raises(ValueError, match="not a reconstruct report"):
         read_report(tmp_path)
+
+
+# --------------------------------------------------------------------------------- pdiff evaluate merge
+def _write(folder, report):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "report.json").write_text(json.dumps(report))
+    return folder
+
+
+def test_merge_command_writes_the_merged_report(tmp_path, capsys):
+    a = _write(tmp_path / "s0", _report((0,), (0.9,)))
+    b = _write(tmp_path / "s12", _report((1, 2), (0.8, 0.7)))
+    out = tmp_path / "merged"
+    assert main(["evaluate", "merge", str(a), str(b / "report.json"), "--out", str(out)]) == 0
+    written = json.loads((out / "report.json").read_text())
+    assert written == merge_reports([read_report(a), read_report(b)])
+    assert written["seeds"] == [0, 1, 2] and written["qd_ratio"] == pytest.approx(0.8)
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]  # no temporary file left beside it
+    assert "seeds 0, 1, 2 from 2 reports" in capsys.readouterr().out
+    # An existing report is kept unless --overwrite says otherwise.
+    assert main(["evaluate", "merge", str(a), str(b), "--out", str(out)]) == 2
+    assert "report.json" in capsys.readouterr().err
+    assert main(["evaluate", "merge", str(a), str(b), "--out", str(out), "--overwrite"]) == 0
+
+
+@pytest.mark.parametrize("case", ["missing", "other evaluation", "repeated seed", "same report twice", "not json"])
+def test_merge_command_refuses_bad_input_in_one_line(tmp_path, capsys, case):
+    a = _write(tmp_path / "s0", _report((0,), (0.9,)))
+    b = tmp_path / "s1"
+    problem = {
+        "missing": "no such report",
+        "other evaluation": "num_episodes is 50",
+        "repeated seed": "seed 0 is also in",
+        "same report twice": "seed 0 is given twice",
+        "not json": "not a JSON report",
+    }[case]
+    if case == "other evaluation":
+        _write(b, _report((1,), (0.8,), num_episodes=50))
+    elif case == "repeated seed":
+        _write(b, _report((0, 1), (0.8, 0.7)))
+    elif case == "same report twice":
+        b = a
+    elif case == "not json":
+        b.mkdir()
+        (b / "report.json").write_text("{")
+    out = tmp_path / "merged"
+    assert main(["evaluate", "merge", str(a), str(b), "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in lines[0]
+    named = b if case == "missing" else b / "report.json"  # the path given, or the report in the folder given
+    assert lines[0].startswith(f"pdiff: error: {named}: ") and problem in lines[0]
+    assert not out.exists()

@@ -230,3 +230,23 @@ def test_files_that_are_not_policies_are_refused(tiny_models, tmp_path):
         load_policy(tiny_models["archive"])
     with pytest.raises(FileNotFoundError, match="no such policy file"):
         load_policy(tmp_path / "missing.safetensors")
+
+
+def test_sampling_options_reach_the_sampler_and_the_file(tiny_models, tmp_path, sampler_calls):
+    out = tmp_path / "ddim.safetensors"
+    assert sample(tiny_models, out, "--measures", *MEASURES, "--num-steps", "4", "--sampler", "ddim") == 0
+    assert sampler_calls == [(4, "ddim")]
+    meta = load_policy(out).metadata
+    assert (meta["num_steps"], meta["sampler"]) == (4, "ddim")
+
+
+def test_sampler_choices_are_the_models(tiny_models, tmp_path, capsys):
+    from typing import get_args
+
+    from lightning_pdiff.cli.options import SAMPLERS
+    from lightning_pdiff.models.ldm import SamplerKind
+
+    assert set(SAMPLERS) == set(get_args(SamplerKind))
+    assert sample(tiny_models, tmp_path / "p.safetensors", "--measures", *MEASURES, "--sampler", "euler") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--sampler: invalid choice: 'euler'" in err

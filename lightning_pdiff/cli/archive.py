@@ -11,6 +11,7 @@ import numpy as np
 
 from lightning_pdiff.archive import save_archive
 from lightning_pdiff.archive.files import check_destination, write_atomic
+from lightning_pdiff.cli import interrupt
 from lightning_pdiff.cli.options import PositiveInts, add_read_options, env_name, read, refuse_existing
 
 
@@ -51,15 +52,12 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from lightning_pdiff.qd.generator import generate
+    from lightning_pdiff.qd.generator import ArchiveGenerator, GeneratorConfig
 
     check_destination(args.out, overwrite=True)  # --resume/--overwrite decide about an existing file
-    archive = generate(
+    config = GeneratorConfig(
         env=args.env,
-        grid_dims=args.grid,
-        out=args.out,
-        resume=args.resume,
-        overwrite=args.overwrite,
+        grid_dims=tuple(args.grid),
         iterations=args.iterations,
         param_dtype="float16" if args.float16 else "float32",
         batch_size=args.batch_size,
@@ -78,6 +76,22 @@ def cmd_generate(args: argparse.Namespace) -> int:
         survivors_only=args.survivors_only,
         checkpoint_every=args.checkpoint_every,
     )
+    gen = ArchiveGenerator(config, args.out, resume=args.resume, overwrite=args.overwrite)
+    if gen.checkpointed is not None:
+        iteration, elites = gen.checkpointed
+        print(f"resumed {config.algorithm_name} from {gen.checkpoint_path} at iteration {iteration} of "
+              f"{config.iterations} ({elites} elites)", flush=True)
+
+    def kept() -> str | None:
+        if gen.checkpointed is None:
+            return None
+        iteration, elites = gen.checkpointed
+        return f"the checkpoint {gen.checkpoint_path} (iteration {iteration} of {config.iterations}, {elites} elites)"
+
+    progress = interrupt.current()
+    progress.keep(kept)
+    progress.go_on(lambda: f"run {progress.command} with --resume" if gen.checkpointed else None)
+    archive = gen.run()
     state = archive.metadata["generator_state"]
     alive = archive.metadata["history"][-1]["alive_share"]
     print(
@@ -86,6 +100,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
         f"{args.episode_length}, {state['evaluations']} evaluations in {state['elapsed_s']:.0f} s"
     )
     return 0
+
+
+def _kept_without(labels: Path, thresholds: Path) -> None:
+    """Ctrl-C between the two writes keeps the labels alone: say so (the rerun must replace them)."""
+    progress = interrupt.current()
+    progress.keep(f"{labels}, but not its thresholds {thresholds}")
+    progress.go_on(f"run {progress.command} with --overwrite")
 
 
 def cmd_label(args: argparse.Namespace) -> int:
@@ -107,10 +128,12 @@ def cmd_label(args: argparse.Namespace) -> int:
         given = read_partial_labels(args.from_json, len(archive))
         labels = propagate_labels(np.asarray(archive.measures), given)
         save_labels_json(labels, out)
+        _kept_without(out, meta)
         write_atomic(meta, json.dumps({"propagated_from": str(args.from_json), "hand_labelled": len(given)}))
     else:
         labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed)
         save_labels_json(labels, out)
+        _kept_without(out, meta)
         write_atomic(meta, json.dumps(dataclasses.asdict(thresholds), indent=1))
     counts = Counter(labels).most_common(8)
     print(f"wrote {out}: {len(labels)} labels, {len(set(labels))} distinct; most common:")

@@ -70,11 +70,12 @@ def cmd_compose(args: argparse.Namespace) -> int:
     evaluator.compile()
     compiled = time.perf_counter()
     result = run_composition(loaded.model, evaluator, pool, args.trials, args.success_fraction, args.seed,
-                             args.guidance_scale, args.num_steps)
+                             args.guidance_scale, args.num_steps, sampler=args.sampler)
     elapsed = {"compile": compiled - start, "run": time.perf_counter() - compiled}
     report = composition_report(
         result, pool, loaded, archive=archive_path, env=env, backend=backend, envs_per_trial=args.envs,
-        seed=args.seed, guidance_scale=args.guidance_scale, num_steps=args.num_steps, label_filter=args.label_filter,
+        seed=args.seed, guidance_scale=args.guidance_scale, num_steps=args.num_steps, sampler=args.sampler,
+        label_filter=args.label_filter,
         label_exclude=args.label_exclude, plot=PLOT_NAME, elapsed=elapsed,
     )
     if args.with_baseline:

@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from lightning_pdiff.cli.options import add_read_options, add_sampling_options, read_options
+from lightning_pdiff.cli.options import add_read_options, add_sampling_options, check_sampling, read_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,10 +34,11 @@ def cmd_latents(args: argparse.Namespace) -> int:
     from lightning_pdiff.evaluation.latents import latent_recall
     from lightning_pdiff.models.loading import load_generator, model_archive
 
+    check_sampling(args.num_steps, args.seed)
     loaded = load_generator(args.checkpoint)
     archive_path, archive = model_archive(loaded, args.archive, **read_options(args))
     with torch.no_grad():
-        report = latent_recall(loaded.model, archive, args.guidance_scale, args.num_steps, args.seed)
+        report = latent_recall(loaded.model, archive, args.guidance_scale, args.num_steps, args.seed, args.sampler)
     if args.json:
         print(json.dumps(report))
         return 0

@@ -39,6 +39,7 @@ from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, Pr
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from lightning_pdiff.callbacks import RolloutEvaluation
+from lightning_pdiff.cli.interrupt_fit import FitInterruptNote
 from lightning_pdiff.cli.progress import PlainProgress, wants_plain_progress
 
 #: ``model.init_args.<name>`` receives ``compute(datamodule)`` at instantiation.
@@ -137,9 +138,13 @@ class PdiffCLI(LightningCLI):
         # no argument for; `--ckpt_path FILE` would then feed e.g. measure_dim back to a VAEModule. `hparams` is the
         # mutable set that checkpoints store.
         accepted = inspect.signature(type(self.model).__init__).parameters
-        for name in DATA_LINKS:
-            if name not in accepted:
-                self.model.hparams.pop(name, None)
+        foreign = [name for name in DATA_LINKS if name not in accepted and name in self.model.hparams]
+        for name in foreign:
+            self.model.hparams.pop(name)
+        if foreign:
+            # The logger writes `hparams_initial` (TensorBoard's hparams.yaml), a frozen copy Lightning took inside
+            # save_hyperparameters before this point: take it again from what is left.
+            self.model.save_hyperparameters(dict(self.model.hparams))
         if not self._checkpointing:
             self._trainer_config()["enable_checkpointing"] = False  # as given, in the saved config.yaml
             self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, ModelCheckpoint)]
@@ -148,6 +153,8 @@ class PdiffCLI(LightningCLI):
             self.trainer.callbacks.append(PlainProgress())
         if not self.trainer.loggers:  # `trainer.logger: false`: nothing to monitor the learning rate into
             self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, LearningRateMonitor)]
+        # What Ctrl-C keeps: `pdiff: interrupted: kept the checkpoint .../last.ckpt (epoch N); ... --ckpt_path last`.
+        self.trainer.callbacks.append(FitInterruptNote())
 
     def _trainer_config(self) -> Any:
         return self.config[self.subcommand].trainer if self.subcommand else self.config.trainer

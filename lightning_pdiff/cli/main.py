@@ -5,7 +5,8 @@
 
 Bad input, in either, gets one line on stderr, ``pdiff: error: <file or option>: <what is wrong> (<what to do>)``,
 and exit code 2; ``--debug`` (anywhere on the command line) or ``PDIFF_DEBUG=1`` shows the traceback instead.
-Anything else (a bug) keeps its traceback.
+Anything else (a bug) keeps its traceback. Ctrl-C gets one line too, ``pdiff: interrupted: kept ...; to go on,
+...``, and exit code 130 (:mod:`lightning_pdiff.cli.interrupt`). Both are decided in one place, :func:`run_command`.
 """
 
 from __future__ import annotations
@@ -14,15 +15,22 @@ import argparse
 import os
 import pickle
 import re
+import signal
 import sys
+import threading
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from lightning_pdiff.archive import ArchiveError
+from lightning_pdiff.cli import interrupt
 from lightning_pdiff.platform import EnvBuildError
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 DEBUG_FLAG = "--debug"
+
+#: What an interrupted ``pdiff fit`` says when its trainer did not say more (no FitInterruptNote callback).
+FIT_KEPT = "the checkpoints the fit wrote before (in <trainer.default_root_dir>/checkpoints; last.ckpt is the latest)"
+FIT_THEN = "run the same command with --ckpt_path last (or without it, if no last.ckpt was written)"
 
 #: The errors that mean bad input (a file, an option, the machine's state), each raised with a message that
 #: names the file or option. ``ValueError`` covers :class:`ArchiveError`, ``CheckpointError`` and the option
@@ -87,20 +95,46 @@ def split_debug(argv: Sequence[str]) -> tuple[list[str], bool]:
     return rest, debug or env not in ("", "0", "false", "no")
 
 
+def run_command(command: Callable[[], int | None], debug: bool = False, hint: Callable[[str], str] | None = None) -> int:
+    """Run one command: its exit code, or, for bad input, one line and 2, for Ctrl-C one line and 130.
+
+    Args:
+        command: The command, called with no arguments; it notes what it keeps in :func:`interrupt.current`.
+        debug: Re-raise instead (the traceback).
+        hint: Turns the message of an argument error into the printed one (``pdiff fit``'s "see --help").
+    """
+    # Lightning ignores SIGINT while it stops an interrupted fit and leaves it so; a caller in the same process
+    # (a notebook, a test) gets its Ctrl-C back.
+    sigint = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+    interrupt.quiet_lightning_notice()
+    with interrupt.watch() as progress:
+        try:
+            return int(command() or 0)
+        except (KeyboardInterrupt, SystemExit) as e:
+            if debug or not interrupt.interrupted(e):
+                raise
+            print(progress.line(), file=sys.stderr)
+            return interrupt.EXIT_CODE
+        except Exception as e:
+            message = None if debug else error_message(e)
+            if message is None:
+                raise
+            if hint is not None and isinstance(e, argparse.ArgumentError):
+                message = hint(message)
+            print(f"pdiff: error: {message}", file=sys.stderr)
+            return 2
+        finally:
+            if sigint is not None and signal.getsignal(signal.SIGINT) is not sigint:
+                signal.signal(signal.SIGINT, sigint)
+
+
 def run_tool(argv: Sequence[str], debug: bool = False) -> int:
     parser = build_tool_parser()
     try:
         args = parser.parse_args(list(argv))
     except SystemExit as e:  # --help, --version, or a usage error already printed on one line
         return e.code if isinstance(e.code, int) else 0 if e.code is None else 2
-    try:
-        return int(args.func(args) or 0)
-    except Exception as e:
-        message = None if debug else error_message(e)
-        if message is None:
-            raise
-        print(f"pdiff: error: {message}", file=sys.stderr)
-        return 2
+    return run_command(lambda: args.func(args), debug)
 
 
 # ------------------------------------------------------------------------------------------ pdiff fit & co.
@@ -181,20 +215,25 @@ def run_lightning(argv: Sequence[str] | None, debug: bool = False) -> int:
     """``None``: LightningCLI reads ``sys.argv`` itself (passing it too makes Lightning warn)."""
     from lightning_pdiff.cli.lightning import build_cli
 
-    try:
-        build_cli(None if argv is None else list(argv), exit_on_error=False)
-    except SystemExit as e:  # --help, --print_config
-        return e.code if isinstance(e.code, int) else 0 if e.code is None else 2
-    except Exception as e:
-        message = None if debug else error_message(e)
-        if message is None:
-            raise
-        if isinstance(e, argparse.ArgumentError) and not message.endswith(")"):
-            command = next((a for a in (argv or sys.argv[1:]) if a in LIGHTNING_COMMANDS), "fit")
-            message += f" (see pdiff {command} --help)"
-        print(f"pdiff: error: {message}", file=sys.stderr)
-        return 2
-    return 0
+    command = next((a for a in (argv or sys.argv[1:]) if a in LIGHTNING_COMMANDS), "fit")
+
+    def fit() -> int:
+        # What Ctrl-C keeps, until the fit's FitInterruptNote names its exact checkpoint.
+        progress = interrupt.current()
+        progress.keep(FIT_KEPT, key=interrupt.FIT_KEY)
+        progress.go_on(FIT_THEN, default=True)
+        try:
+            build_cli(None if argv is None else list(argv), exit_on_error=False)
+        except SystemExit as e:  # --help, --print_config; Ctrl-C during a fit goes on to run_command
+            if interrupt.interrupted(e):
+                raise
+            return e.code if isinstance(e.code, int) else 0 if e.code is None else 2
+        return 0
+
+    def hint(message: str) -> str:
+        return message if message.endswith(")") else f"{message} (see pdiff {command} --help)"
+
+    return run_command(fit, debug, hint)
 
 
 def main(args: Sequence[str] | None = None) -> int:

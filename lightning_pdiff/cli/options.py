@@ -19,6 +19,10 @@ if TYPE_CHECKING:  # imported when used: building the `pdiff` parser must not lo
 #: Seeds the evaluator (and so a rendered episode or composition trial) accepts.
 MAX_SEED = 2**32
 
+#: ``--sampler`` values: :data:`lightning_pdiff.models.ldm.SamplerKind`, spelled here so that building the parser
+#: loads no model code.
+SAMPLERS = ("dpm_solver", "ddim")
+
 
 class PositiveInts(argparse.Action):
     """``nargs="+"`` of positive whole numbers. Such an option takes every value after it, so given before a
@@ -127,7 +131,9 @@ def add_text_encoder_option(p: argparse.ArgumentParser) -> None:
 def add_sampling_options(p: argparse.ArgumentParser) -> None:
     """The LDM sampling settings a command may override."""
     p.add_argument("--guidance-scale", type=finite_float, help="classifier-free guidance scale (default: the model's)")
-    p.add_argument("--num-steps", type=int, help="DDIM sampling steps (default: the model's)")
+    p.add_argument("--num-steps", type=int, help="sampling steps (default: the model's)")
+    p.add_argument("--sampler", choices=SAMPLERS,
+                   help="diffusion sampler: dpm_solver (DPM-Solver++(2M)) or ddim (default: the model's)")
 
 
 def check_sampling(num_steps: int | None, seed: int | None = None) -> None:

@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from lightning_pdiff.cli import interrupt
 
 if TYPE_CHECKING:  # imported when the command runs: building the `pdiff` parser must not load Lightning
     from lightning.pytorch import Trainer
@@ -38,12 +41,17 @@ def _rollout_metrics(cli: LightningCLI) -> dict[str, float]:
 
 
 def last_checkpoint(trainer: Trainer) -> str:
-    """The ``last.ckpt`` a fit wrote: the configs keep it in a ModelCheckpoint of its own (Lightning writes
-    ``last.ckpt`` only when that callback saves, so a monitored callback's would be its best epoch)."""
-    paths = [cb.last_model_path for cb in trainer.checkpoint_callbacks if cb.last_model_path]
-    if not paths:
+    """The ``last.ckpt`` a fit wrote (:func:`~lightning_pdiff.cli.interrupt_fit.last_checkpoint`).
+
+    Raises:
+        RuntimeError: it wrote none.
+    """
+    from lightning_pdiff.cli.interrupt_fit import last_checkpoint as written
+
+    path = written(trainer)
+    if path is None:
         raise RuntimeError("the fit wrote no last.ckpt: give one ModelCheckpoint save_last: true")
-    return paths[-1]
+    return path
 
 
 def cmd_quickstart(args: argparse.Namespace) -> int:
@@ -56,9 +64,18 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     # them): one thread is the safe default for models this small.
     torch.set_num_threads(args.threads)
     extra = [f"--data.init_args.archive_path={args.archive}"] if args.archive else []
+    # Ctrl-C during the VAE's fit: quickstart starts over. During the LDM's: the VAE is trained, and its fit by
+    # hand goes on from there.
+    progress = interrupt.current()
+    progress.go_on("run the same command again (quickstart starts over)")
     vae = _fit(args.vae_config, extra)
     vae_ckpt = last_checkpoint(vae.trainer)
-    ldm = _fit(args.ldm_config, [*extra, f"--model.init_args.vae_checkpoint={vae_ckpt}"])
+    ldm_args = [*extra, f"--model.init_args.vae_checkpoint={vae_ckpt}"]
+    progress.keep(f"the trained VAE {vae_ckpt}", key="vae")
+    progress.keep(None, key=interrupt.FIT_KEY)  # the VAE fit's own note, said above
+    progress.go_on(None)
+    progress.command = shlex.join(["pdiff", "fit", "--config", args.ldm_config, *ldm_args])
+    ldm = _fit(args.ldm_config, ldm_args)
     ldm_ckpt = last_checkpoint(ldm.trainer)
     summary = {
         "vae": {"checkpoint": vae_ckpt, "log_dir": vae.trainer.logger.log_dir, **_rollout_metrics(vae)},

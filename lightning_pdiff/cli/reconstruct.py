@@ -1,10 +1,14 @@
-"""``pdiff evaluate reconstruct`` and ``pdiff evaluate baseline``: archive reconstruction reports.
+"""``pdiff evaluate reconstruct``, ``pdiff evaluate baseline`` and ``pdiff evaluate merge``: archive reconstruction
+reports.
 
-Both write ``DIR/report.json`` (metrics averaged over ``--seeds``, with ``_std`` and ``per_seed``), ``DIR/cdf.png``,
-``DIR/heatmaps.png`` and the same to TensorBoard under ``DIR/tensorboard``::
+The first two write ``DIR/report.json`` (metrics averaged over ``--seeds``, with ``_std`` and ``per_seed``),
+``DIR/cdf.png``, ``DIR/heatmaps.png`` and the same to TensorBoard under ``DIR/tensorboard``; ``merge`` writes the
+``DIR/report.json`` of reports of one evaluation run over different seeds
+(:func:`~lightning_pdiff.evaluation.report_merge.merge_reports`)::
 
     pdiff evaluate reconstruct --checkpoint runs/walker2d/ldm/checkpoints/last.ckpt --out reports/ldm
     pdiff evaluate baseline --archive data/walker2d_me_25x25.safetensors --method pca --components 64 --out reports/pca64
+    pdiff evaluate merge reports/ldm_s0 reports/ldm_s1 --out reports/ldm_seeds01
 """
 
 from __future__ import annotations
@@ -18,10 +22,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lightning_pdiff.archive.files import WriteError, write_atomic
+from lightning_pdiff.cli import interrupt
 from lightning_pdiff.cli.options import (
     add_read_options,
     add_sampling_options,
     add_text_encoder_option,
+    check_sampling,
     read,
     read_options,
     refuse_existing,
@@ -90,17 +96,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_read_options(b)
     b.set_defaults(func=cmd_baseline)
 
+    m = sub.add_parser(
+        "merge",
+        help="merge reconstruct (or baseline) reports of one evaluation run over different seeds",
+        description="One report.json over the seeds of all REPORTs, as one run with all their --seeds would have "
+        "written it (no figures). The reports must be of the same model, archive and settings, and share no seed.",
+    )
+    m.add_argument("reports", nargs="+", type=Path, metavar="REPORT", help="a report.json, or the folder holding it")
+    m.add_argument("--out", required=True, type=Path, help="output folder (report.json)")
+    m.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")
+    m.set_defaults(func=cmd_merge)
+
 
 # ---------------------------------------------------------------------------------------------- sources
 class GeneratorSource:
     """A diffusion model's ``make_policies`` with chosen sampling settings (a
     :class:`~lightning_pdiff.models.protocols.PolicySource`; the report calls it with a seed)."""
 
-    def __init__(self, model: LatentDiffusionModule, guidance_scale: float | None, num_steps: int | None) -> None:
-        self.model, self.guidance_scale, self.num_steps = model, guidance_scale, num_steps
+    def __init__(self, model: LatentDiffusionModule, guidance_scale: float | None, num_steps: int | None,
+                 sampler: str | None = None) -> None:
+        self.model, self.guidance_scale, self.num_steps, self.sampler = model, guidance_scale, num_steps, sampler
 
     def make_policies(self, elites: Mapping[str, Any], seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return self.model.make_policies(elites, seed, self.guidance_scale, self.num_steps)
+        return self.model.make_policies(elites, seed, self.guidance_scale, self.num_steps, self.sampler)
 
 
 # ---------------------------------------------------------------------------------------------- output
@@ -117,10 +135,7 @@ def write_outputs(out: Path, report: dict[str, Any], results: list[SeedResult], 
     from lightning_pdiff.evaluation.fidelity import report_figures
     from lightning_pdiff.evaluation.plots import save_figure
 
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise WriteError(out, e) from e
+    _make_folder(out)
     figures = report_figures(results[0], name)
     for fig_name, fig in figures.items():
         try:
@@ -136,7 +151,7 @@ def write_outputs(out: Path, report: dict[str, Any], results: list[SeedResult], 
                     writer.add_scalar(f"reconstruct/{key}", value, 0)
             for fig_name, fig in figures.items():
                 writer.add_figure(f"reconstruct/{fig_name}", fig, 0)
-    write_atomic(out / REPORT, json.dumps(report, indent=2, default=_json_default) + "\n")
+    _write_report(out, report)
 
 
 def _settings(args: argparse.Namespace) -> RolloutSettings:
@@ -148,12 +163,41 @@ def _settings(args: argparse.Namespace) -> RolloutSettings:
 
 
 def _cache(args: argparse.Namespace) -> RolloutCache | None:
+    """The rollout cache, noted as what Ctrl-C keeps: the passes of the archive's own policies done so far."""
     from lightning_pdiff.evaluation.rollout_cache import RolloutCache, default_cache_dir
 
-    return None if args.no_rollout_cache else RolloutCache(args.rollout_cache or default_cache_dir())
+    if args.no_rollout_cache:
+        return None
+    cache = RolloutCache(args.rollout_cache or default_cache_dir())
+
+    def kept() -> str | None:
+        if not cache.hits + cache.writes:
+            return None
+        return (f"{cache.hits + cache.writes} rollout pass(es) of the archive's own policies in the cache "
+                f"{cache.directory} ({cache.writes} new)")
+
+    progress = interrupt.current()
+    progress.keep(kept)
+    progress.go_on(lambda: f"run {progress.command}: it reads the cached passes back instead of rolling them out "
+                   "again" if cache.hits + cache.writes else None)
+    return cache
 
 
-def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
+def _make_folder(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise WriteError(out, e) from e
+
+
+def _write_report(out: Path, report: Mapping[str, Any]) -> None:
+    """``out/report.json``, written atomically (a reader never sees half of it)."""
+    _make_folder(out)
+    write_atomic(out / REPORT, json.dumps(report, indent=2, default=_json_default) + "\n")
+
+
+def _print_summary(out: Path, report: Mapping[str, Any], written: tuple[str, ...] = (REPORT, "cdf.png", "heatmaps.png")
+                   ) -> None:
     keys = ("qd_ratio", "coverage_ratio", "reward_ratio", "mean_error_in_measure", "measure_js_divergence",
             "noise_floor_qd_ratio", "noise_floor_coverage_ratio", "compression_ratio", "label_accuracy",
             "noise_floor_label_accuracy")
@@ -163,7 +207,7 @@ def _print_summary(out: Path, report: Mapping[str, Any]) -> None:
             std = report.get(f"{k}_std")
             extra = f"  (std {std:.4f})" if std and len(report.get("seeds", [])) > 1 else ""
             print(f"{k:<{width}}  {report[k]:.4f}{extra}")
-    print(f"wrote {out / REPORT}, {out / 'cdf.png'}, {out / 'heatmaps.png'}")
+    print("wrote " + ", ".join(str(out / name) for name in written))
 
 
 # ---------------------------------------------------------------------------------------------- commands
@@ -174,6 +218,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from lightning_pdiff.models.loading import check_conditions, load_model, model_archive
 
     refuse_existing(args.out / REPORT, args.overwrite)
+    check_sampling(args.num_steps)
     settings = _settings(args)
     loaded = load_model(args.checkpoint, text_encoder=args.text_encoder)
     archive_path, archive = model_archive(loaded, args.archive, **read_options(args))
@@ -192,7 +237,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         check_scorable(archive.env.name, archive.labels, str(args.labels))
         thresholds = read_thresholds(thresholds_path(args.labels))
     if loaded.kind == "ldm":
-        source: PolicySource = GeneratorSource(model, args.guidance_scale, args.num_steps)
+        source: PolicySource = GeneratorSource(model, args.guidance_scale, args.num_steps, args.sampler)
         name = f"LDM ({loaded.conditioning})"
     else:
         source, name = model, "VAE reconstruction"
@@ -203,6 +248,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "archive": str(archive_path),
         "guidance_scale": args.guidance_scale if loaded.kind == "ldm" else None,
         "num_steps": args.num_steps if loaded.kind == "ldm" else None,
+        "sampler": args.sampler if loaded.kind == "ldm" else None,
         **model_compression(model, len(archive), archive.spec),
     }
     report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
@@ -241,4 +287,15 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     report, results = reconstruction_report(pca, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
     write_outputs(args.out, report, results, f"PCA-{args.components}", not args.no_tensorboard)
     _print_summary(args.out, report)
+    return 0
+
+
+def cmd_merge(args: argparse.Namespace) -> int:
+    from lightning_pdiff.evaluation.report_merge import merge_reports, read_report
+
+    refuse_existing(args.out / REPORT, args.overwrite)
+    merged = merge_reports([read_report(path) for path in args.reports])
+    _write_report(args.out, merged)
+    print(f"seeds {', '.join(map(str, merged['seeds']))} from {len(args.reports)} reports")
+    _print_summary(args.out, merged, written=(REPORT,))
     return 0

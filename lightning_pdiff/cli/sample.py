@@ -80,7 +80,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
     if "measures" in condition:
         _warn_outside_grid(condition["measures"], archive)
 
-    settings = dict(seed=args.seed, guidance_scale=args.guidance_scale, num_steps=args.num_steps)
+    settings = dict(seed=args.seed, guidance_scale=args.guidance_scale, num_steps=args.num_steps, sampler=args.sampler)
     generated = generate_policy(loaded, condition, **settings)
     spec = loaded.model.policy_spec
     save_policy(out, spec, generated.params[0], generated.obs_mean[0], generated.obs_var[0],

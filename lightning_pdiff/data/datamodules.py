@@ -125,30 +125,37 @@ def elite_batch(archive: Archive, indices: np.ndarray, device: torch.device | st
 class ArchiveDataset(Dataset):
     """Elites of an archive as dicts of tensors.
 
-    Each item has ``params (P,)``, ``obs_mean (obs,)``, ``obs_var (obs,)``, ``measures (k,)``,
-    ``objective ()``, ``index ()`` (row in the archive) and, when ``with_labels``, ``label`` (str).
+    Each item has ``params (P,)``, ``obs_mean (obs,)``, ``obs_var (obs,)`` (unless ``with_policies`` is off),
+    ``measures (k,)``, ``objective ()``, ``index ()`` (row in the archive) and, when ``with_labels``, ``label``
+    (str).
     """
 
-    def __init__(self, archive: Archive, indices: np.ndarray, with_labels: bool = False) -> None:
+    def __init__(self, archive: Archive, indices: np.ndarray, with_labels: bool = False,
+                 with_policies: bool = True) -> None:
         if with_labels and archive.labels is None:
             raise ArchiveError(f"{archive.source or 'archive'}: has no text labels (pass a labels JSON file)")
         self.archive = archive
         self.indices = np.asarray(indices, dtype=np.int64)
         self.with_labels = with_labels
+        self.with_policies = with_policies
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         a, j = self.archive, int(self.indices[i])
-        item: dict[str, Any] = {
-            "params": torch.from_numpy(np.array(a.params[j], dtype=np.float32)),
-            "obs_mean": torch.from_numpy(np.array(a.obs_mean[j], dtype=np.float32)),
-            "obs_var": torch.from_numpy(np.array(a.obs_var[j], dtype=np.float32)),
-            "measures": torch.from_numpy(np.array(a.measures[j], dtype=np.float32)),
-            "objective": torch.tensor(float(a.objectives[j])),
-            "index": torch.tensor(j),
-        }
+        item: dict[str, Any] = {}
+        if self.with_policies:
+            item.update(
+                params=torch.from_numpy(np.array(a.params[j], dtype=np.float32)),
+                obs_mean=torch.from_numpy(np.array(a.obs_mean[j], dtype=np.float32)),
+                obs_var=torch.from_numpy(np.array(a.obs_var[j], dtype=np.float32)),
+            )
+        item.update(
+            measures=torch.from_numpy(np.array(a.measures[j], dtype=np.float32)),
+            objective=torch.tensor(float(a.objectives[j])),
+            index=torch.tensor(j),
+        )
         if self.with_labels:
             item["label"] = a.labels[j]
         return item
@@ -171,6 +178,8 @@ class ArchiveDataModule(L.LightningDataModule):
     """
 
     with_labels: bool = False
+    #: Whether batches carry each elite's policy (``params``, ``obs_mean``, ``obs_var``).
+    with_policies: bool = True
 
     def __init__(
         self,
@@ -255,7 +264,7 @@ class ArchiveDataModule(L.LightningDataModule):
 
     def _loader(self, indices: np.ndarray, shuffle: bool) -> DataLoader:
         return DataLoader(
-            ArchiveDataset(self.archive, indices, with_labels=self.with_labels),
+            ArchiveDataset(self.archive, indices, with_labels=self.with_labels, with_policies=self.with_policies),
             batch_size=self._per_device_batch,
             shuffle=shuffle,
             num_workers=self.num_workers,
@@ -282,7 +291,16 @@ class PolicyDataModule(ArchiveDataModule):
 
 class LatentDataModule(ArchiveDataModule):
     """Data for the latent diffusion model: as :class:`PolicyDataModule`, plus ``label`` (list of B strings)
-    when ``use_labels`` is set (labels from the archive or ``labels_path``)."""
+    when ``use_labels`` is set (labels from the archive or ``labels_path``). The other arguments are
+    :class:`ArchiveDataModule`'s.
+
+    Args:
+        use_labels: Batches carry the elites' text labels (text conditioning).
+        load_policies: Batches carry the elites' policies (``params``, ``obs_mean``, ``obs_var``). A model that
+            caches its latents (``cache_latents``, the default) reads the policies once, when it encodes the
+            archive at the start of fitting, and needs only ``index`` and the conditions from a batch: ``False``
+            spares reading every elite's parameters every epoch (a memory-mapped archive then stays on disk).
+    """
 
     def __init__(
         self,
@@ -297,12 +315,14 @@ class LatentDataModule(ArchiveDataModule):
         grid_dims: list[int] | None = None,
         labels_path: str | None = None,
         use_labels: bool = False,
+        load_policies: bool = True,
     ) -> None:
         super().__init__(
             archive_path, batch_size, num_workers, val_fraction, split_seed, trust_pickle, nonfinite, env,
             grid_dims, labels_path,
         )
         self.with_labels = use_labels
+        self.with_policies = load_policies
         if use_labels and self.archive.labels is None:
             raise ArchiveError(
                 f"{archive_path}: has no text labels; pass labels_path (make one with `pdiff archive label`)"

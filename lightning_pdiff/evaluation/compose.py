@@ -392,7 +392,7 @@ class ArchiveBaseline:
         return np.asarray(rows, dtype=np.int64)
 
     def generate(self, measures: np.ndarray | torch.Tensor | None = None, texts: Sequence[str] | None = None,
-                 guidance_scale: float | None = None, num_steps: int | None = None,
+                 guidance_scale: float | None = None, num_steps: int | None = None, sampler: str | None = None,
                  seed: int | None = 0) -> GeneratedPolicies:
         import torch
 
@@ -490,7 +490,7 @@ def trial_rngs(seed: int, num_trials: int) -> list[np.random.Generator]:
 
 def run_trial(model: PolicyGenerator, evaluator: CompositionEvaluator, pool: ConditionPool,
               rng: np.random.Generator, guidance_scale: float | None = None,
-              num_steps: int | None = None) -> tuple[np.ndarray, ComposedEpisodes]:
+              num_steps: int | None = None, sampler: str | None = None) -> tuple[np.ndarray, ComposedEpisodes]:
     """Draw ``(B, S)`` conditions, generate one policy for each and roll out the composed episodes.
 
     Args:
@@ -500,6 +500,7 @@ def run_trial(model: PolicyGenerator, evaluator: CompositionEvaluator, pool: Con
         rng: This trial's generator: conditions, sampling seed and env seeds all come from it.
         guidance_scale: Classifier-free guidance scale (None: the model's default).
         num_steps: Sampling steps (None: the model's default).
+        sampler: Diffusion sampler (None: the model's default).
 
     Returns:
         The requested conditions (``(B, S, k)`` measures or ``(B, S)`` labels) and the episodes.
@@ -508,12 +509,11 @@ def run_trial(model: PolicyGenerator, evaluator: CompositionEvaluator, pool: Con
     requested = pool.draw(rng, (b, s))
     sampling_seed = int(rng.integers(0, 2**31 - 1))
     env_seeds = rng.integers(0, 2**32, size=b, dtype=np.uint64)
+    settings = dict(guidance_scale=guidance_scale, num_steps=num_steps, sampler=sampler, seed=sampling_seed)
     if pool.conditioning == "measures":
-        generated = model.generate(measures=requested.reshape(b * s, -1), guidance_scale=guidance_scale,
-                                   num_steps=num_steps, seed=sampling_seed)
+        generated = model.generate(measures=requested.reshape(b * s, -1), **settings)
     else:
-        generated = model.generate(texts=[str(t) for t in requested.ravel()], guidance_scale=guidance_scale,
-                                   num_steps=num_steps, seed=sampling_seed)
+        generated = model.generate(texts=[str(t) for t in requested.ravel()], **settings)
     params, obs_mean, obs_var = (a.reshape(b, s, -1) for a in generated.numpy())
     return requested, evaluator.evaluate(params, obs_mean, obs_var, env_seeds)
 
@@ -521,7 +521,7 @@ def run_trial(model: PolicyGenerator, evaluator: CompositionEvaluator, pool: Con
 def run_composition(model: PolicyGenerator, evaluator: CompositionEvaluator, pool: ConditionPool,
                     num_trials: int = 10, success_fraction: float = 0.8, seed: int = 0,
                     guidance_scale: float | None = None, num_steps: int | None = None,
-                    progress: bool | None = None) -> CompositionResult:
+                    progress: bool | None = None, sampler: str | None = None) -> CompositionResult:
     """The composition protocol: ``num_trials`` trials of ``evaluator.num_envs`` composed episodes.
 
     Args:
@@ -534,6 +534,7 @@ def run_composition(model: PolicyGenerator, evaluator: CompositionEvaluator, poo
         guidance_scale: Classifier-free guidance scale (None: the model's default).
         num_steps: Sampling steps (None: the model's default).
         progress: Show a tqdm bar over trials (None: only on a terminal).
+        sampler: Diffusion sampler (None: the model's default).
 
     Raises:
         ValueError: ``num_trials`` not positive or ``success_fraction`` outside ``(0, 1]``.
@@ -545,13 +546,14 @@ def run_composition(model: PolicyGenerator, evaluator: CompositionEvaluator, poo
     if not 0.0 < success_fraction <= 1.0:
         raise ValueError(f"success_fraction must lie in (0, 1], got {success_fraction}")
     requested, episodes = [], []
-    bar = tqdm(trial_rngs(seed, num_trials), desc="compose", unit="trial",
-               disable=None if progress is None else not progress)
-    for rng in bar:
-        req, eps = run_trial(model, evaluator, pool, rng, guidance_scale, num_steps)
-        requested.append(req)
-        episodes.append(eps)
-        bar.set_postfix(alive=f"{eps.episode_lengths.mean():.0f}/{evaluator.episode_length}")
+    # Closed however the loop ends (Ctrl-C included), so that what is printed next starts on its own line.
+    with tqdm(trial_rngs(seed, num_trials), desc="compose", unit="trial",
+              disable=None if progress is None else not progress) as bar:
+        for rng in bar:
+            req, eps = run_trial(model, evaluator, pool, rng, guidance_scale, num_steps, sampler)
+            requested.append(req)
+            episodes.append(eps)
+            bar.set_postfix(alive=f"{eps.episode_lengths.mean():.0f}/{evaluator.episode_length}")
     return CompositionResult(
         segment_measures=np.stack([e.segment_measures for e in episodes]),
         segment_lengths=np.stack([e.segment_lengths for e in episodes]),
@@ -628,13 +630,12 @@ def _conditions_text(pool: ConditionPool) -> str:
 
 def composition_report(result: CompositionResult, pool: ConditionPool, loaded: LoadedModel, *, archive: str,
                        env: str, backend: str, envs_per_trial: int, seed: int,
-                       guidance_scale: float | None = None, num_steps: int | None = None,
+                       guidance_scale: float | None = None, num_steps: int | None = None, sampler: str | None = None,
                        label_filter: str | None = None, label_exclude: str | None = None, plot: str | None = None,
                        elapsed: Mapping[str, float] | None = None) -> dict[str, Any]:
     """A composition run as JSON-ready values: the results, then what defines them (model, archive, settings;
     ``None`` sampling settings are reported as the model's defaults they stand for). ``elapsed`` holds the
     ``compile`` and ``run`` seconds."""
-    hp = loaded.model.hparams
     mem_per_segment = result.mem_per_segment()
     elapsed = elapsed or {}
     return {
@@ -666,8 +667,7 @@ def composition_report(result: CompositionResult, pool: ConditionPool, loaded: L
         "backend": backend,
         "deterministic_actions": True,
         "seed": int(seed),
-        "guidance_scale": float(hp.guidance_scale if guidance_scale is None else guidance_scale),
-        "num_steps": int(hp.num_sampling_steps if num_steps is None else num_steps),
+        **loaded.model.sampling_settings(guidance_scale, num_steps, sampler),
         "plot": plot,
         "compile_s": round(elapsed.get("compile", 0.0), 2),
         "run_s": round(elapsed.get("run", 0.0), 2),

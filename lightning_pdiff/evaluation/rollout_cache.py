@@ -63,10 +63,16 @@ class RolloutCache:
 
     Reads that fail (a truncated or foreign file) count as misses; writes are atomic, so two processes filling
     the same cache never leave half a file.
+
+    Attributes:
+        hits: Entries this object found (rollouts it did not have to run).
+        writes: Entries this object stored.
     """
 
     def __init__(self, directory: str | os.PathLike) -> None:
         self.directory = Path(directory)
+        self.hits = 0
+        self.writes = 0
 
     def _path(self, key: str) -> Path:
         return self.directory / f"{key}.npz"
@@ -77,13 +83,17 @@ class RolloutCache:
             return None
         try:
             with np.load(path, allow_pickle=False) as data:
-                return {name: data[name] for name in data.files}
+                entry = {name: data[name] for name in data.files}
         except (OSError, ValueError, EOFError):
             return None
+        self.hits += 1
+        return entry
 
     def put(self, key: str, arrays: dict[str, np.ndarray]) -> Path:
         from lightning_pdiff.archive.files import write_atomic
 
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        return write_atomic(self._path(key), buf.getvalue())
+        path = write_atomic(self._path(key), buf.getvalue())
+        self.writes += 1
+        return path

@@ -92,6 +92,7 @@ class PolicyGenerator(Protocol):
         *,
         guidance_scale: float | None = None,
         num_steps: int | None = None,
+        sampler: str | None = None,
         seed: int | None = 0,
     ) -> GeneratedPolicies:
         """One policy per condition.
@@ -101,6 +102,7 @@ class PolicyGenerator(Protocol):
             texts: ``B`` text labels (text-conditioned models).
             guidance_scale: Classifier-free guidance scale (None: the model's default).
             num_steps: Sampling steps (None: the model's default).
+            sampler: Diffusion sampler, ``"dpm_solver"`` or ``"ddim"`` (None: the model's default).
             seed: Seed of the sampling noise; the same seed gives the same policies.
         """
         ...

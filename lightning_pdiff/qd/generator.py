@@ -103,6 +103,11 @@ class GeneratorConfig:
                 f"--batch-size {self.batch_size} must be a positive multiple of --num-emitters {self.num_emitters}"
             )
 
+    @property
+    def algorithm_name(self) -> str:
+        """The algorithm in a few words, for progress bars and messages (``"CMA-MAE"``, ``"MAP-Elites (Iso+LineDD)"``)."""
+        return "MAP-Elites (Iso+LineDD)" if self.algorithm == "iso_line" else "CMA-MAE"
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["grid_dims"] = list(self.grid_dims)
@@ -219,6 +224,8 @@ class ArchiveGenerator:
         )
         self.obs_stats = RunningObsStats(self.spec.obs_dim)
         self.iteration = 0
+        #: ``(iteration, elites)`` of the checkpoint on disk that a resume continues from (``None``: none yet).
+        self.checkpointed: tuple[int, int] | None = None
         self.evaluations = 0
         self.elapsed = 0.0
         self.history: list[dict[str, float]] = []
@@ -315,6 +322,7 @@ class ArchiveGenerator:
         self.history = list(ckpt.metadata.get("history") or [])
         # The archive is non-empty now, so the emitter mutates elites; reseed its stream for this point.
         self._build_pyribs(seed=self.config.seed + 1_000 * self.iteration, initial=None)
+        self.checkpointed = (self.iteration, len(ckpt))
         log.info("resumed %s at iteration %d with %d elites", path, self.iteration, len(ckpt))
 
     # ------------------------------------------------------------------ the loop
@@ -357,25 +365,30 @@ class ArchiveGenerator:
         from tqdm.auto import tqdm
 
         cfg = self.config
-        bar = tqdm(total=cfg.iterations, initial=self.iteration, disable=not self.progress, desc="MAP-Elites",
-                   unit="it", dynamic_ncols=True)
         t0 = time.perf_counter() - self.elapsed
-        while self.iteration < cfg.iterations:
-            self.step()
-            self.elapsed = time.perf_counter() - t0
-            row = self.stats()
-            bar.update(1)
-            bar.set_postfix(elites=row["elites"], coverage=f"{row['coverage']:.3f}", qd=f"{row['qd_score']:.4g}",
-                            alive=f"{row['alive_share']:.2f}", best=f"{row['objective_max']:.1f}")
-            if cfg.checkpoint_every and self.iteration % cfg.checkpoint_every == 0:
-                self.history.append(row)
-                self.save(self.checkpoint_path, overwrite=True)
-        bar.close()
+        # Closed however the loop ends, so that a message after an interruption starts on a line of its own.
+        with tqdm(total=cfg.iterations, initial=self.iteration, disable=not self.progress, desc=cfg.algorithm_name,
+                  unit="it", dynamic_ncols=True) as bar:
+            while self.iteration < cfg.iterations:
+                self.step()
+                self.elapsed = time.perf_counter() - t0
+                row = self.stats()
+                bar.update(1)
+                bar.set_postfix(elites=row["elites"], coverage=f"{row['coverage']:.3f}", qd=f"{row['qd_score']:.4g}",
+                                alive=f"{row['alive_share']:.2f}", best=f"{row['objective_max']:.1f}")
+                if cfg.checkpoint_every and self.iteration % cfg.checkpoint_every == 0:
+                    self.history.append(row)
+                    self._checkpoint()
         if not self.history or self.history[-1]["iteration"] != self.iteration:
             self.history.append(self.stats())
-        self.save(self.checkpoint_path, overwrite=True)
+        self._checkpoint()
         final = self.save(self.out, overwrite=True, param_dtype=cfg.param_dtype)
         return final
+
+    def _checkpoint(self) -> None:
+        saved = self.save(self.checkpoint_path, overwrite=True)
+        if len(saved):  # an empty archive is not written
+            self.checkpointed = (self.iteration, len(saved))
 
     def stats(self) -> dict[str, float]:
         """The run's figures now: evaluations, elites, coverage, QD score (PPGA offset), mean / max objective,

@@ -21,6 +21,14 @@ from lightning_pdiff.archive.archive import Archive
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule, record_archive
 from lightning_pdiff.diffusion.schedulers import BetaSchedule, DDPMScheduler, PredictionType
+from lightning_pdiff.models.checkpoints import (
+    REFITTED_BUFFERS,
+    check_checkpoint_finite,
+    check_finite,
+    read_checkpoint,
+    restoring_from,
+)
+from lightning_pdiff.models.hparams import checkpoint_arguments
 from lightning_pdiff.models.ldm.conditioners import (
     DEFAULT_TEXT_ENCODER,
     Conditioner,
@@ -110,7 +118,8 @@ class LatentDiffusionModule(L.LightningModule):
         text_encoder: Hub id or local folder of the text encoder (text conditioning); see
             :class:`~lightning_pdiff.models.ldm.conditioners.TextConditioner`.
         text_encoder_config: ``T5Config`` arguments for a random text encoder instead (tests, smoke runs).
-        text_lr: Learning rate of the text encoder, fine-tuned end to end.
+        text_lr: Learning rate of the text encoder, fine-tuned end to end; ``0`` freezes it (no gradients, eval mode,
+            each distinct label encoded once and cached: a text step then costs what a measure step costs).
         text_max_length: Longest tokenised label.
         local_files_only: Load the text encoder without touching the network.
         cache_latents: Encode the elites once at the start of fitting (else per batch).
@@ -173,8 +182,6 @@ class LatentDiffusionModule(L.LightningModule):
         if vae_hparams is None:
             # Read the VAE's own hyperparameters from its file: when LightningCLI builds this module, a nested
             # `VAEModule.load_from_checkpoint` would record *this* module's config as the VAE's `hparams`.
-            from lightning_pdiff.models.loading import check_finite, read_checkpoint
-
             try:
                 ckpt = read_checkpoint(vae_checkpoint, what="VAE checkpoint")
             except FileNotFoundError:
@@ -203,7 +210,8 @@ class LatentDiffusionModule(L.LightningModule):
                 measure_dim, d_cond, measure_hidden, measure_fourier_features, measure_fourier_scale
             )
         else:
-            conditioner = TextConditioner(text_encoder, d_cond, text_max_length, text_encoder_config, local_files_only)
+            conditioner = TextConditioner(text_encoder, d_cond, text_max_length, text_encoder_config, local_files_only,
+                                          freeze=text_lr == 0)
         unet = ConditionalUNet(
             in_channels=shape[0],
             sample_size=shape[1],
@@ -231,8 +239,6 @@ class LatentDiffusionModule(L.LightningModule):
         """The constructor arguments a checkpoint's hyperparameters describe: its entries that are arguments
         (without e.g. LightningCLI's private ``_instantiator``), and for an argument of :data:`PAPER_SETTINGS` that
         the checkpoint predates, the value it was trained with rather than today's default."""
-        from lightning_pdiff.models.hparams import checkpoint_arguments
-
         return checkpoint_arguments(cls, hparams, PAPER_SETTINGS)
 
     # ------------------------------------------------------------------ facts
@@ -257,8 +263,6 @@ class LatentDiffusionModule(L.LightningModule):
         """Refuse NaN/Inf weights or optimizer states wherever a checkpoint is loaded (``--ckpt_path`` resume,
         ``load_from_checkpoint``): training on would spread them to every weight. An unfitted latent scale is
         accepted, since fitting refits it."""
-        from lightning_pdiff.models.loading import REFITTED_BUFFERS, check_checkpoint_finite, restoring_from
-
         check_checkpoint_finite(restoring_from(self), checkpoint, unfitted_ok=REFITTED_BUFFERS)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -294,6 +298,9 @@ class LatentDiffusionModule(L.LightningModule):
             )
         if self.hparams.conditioning == "text" and not datamodule.with_labels:
             raise ValueError("text conditioning needs a LatentDataModule with use_labels=True")
+        if not self.hparams.cache_latents and not datamodule.with_policies:
+            raise ValueError("cache_latents=False encodes every batch's policies, but the data module leaves them out "
+                             "(set data.init_args.load_policies: true, or model.init_args.cache_latents: true)")
         return datamodule
 
     def encode_rows(self, archive: Archive, rows: np.ndarray) -> Iterator[tuple[np.ndarray, torch.Tensor]]:
@@ -386,7 +393,8 @@ class LatentDiffusionModule(L.LightningModule):
         if isinstance(self.conditioner, TextConditioner):
             text_params = list(self.conditioner.encoder.parameters())
         text_ids = {id(p) for p in text_params}
-        main = [p for p in self.diffusion.parameters() if id(p) not in text_ids]
+        main = [p for p in self.diffusion.parameters() if id(p) not in text_ids and p.requires_grad]
+        text_params = [p for p in text_params if p.requires_grad]  # none when the encoder is frozen
         groups: list[dict[str, Any]] = [{"params": main, "lr": self.hparams.lr}]
         if text_params:
             groups.append({"params": text_params, "lr": self.hparams.text_lr})
@@ -423,6 +431,16 @@ class LatentDiffusionModule(L.LightningModule):
         finally:
             self.train(was_training)
 
+    def sampling_settings(self, guidance_scale: float | None = None, num_steps: int | None = None,
+                          sampler: SamplerKind | None = None) -> dict[str, Any]:
+        """``{"guidance_scale", "num_steps", "sampler"}`` that :meth:`generate` uses for these arguments: each
+        ``None`` stands for the model's own setting (what a report or a policy file records)."""
+        return {
+            "guidance_scale": float(self.hparams.guidance_scale if guidance_scale is None else guidance_scale),
+            "num_steps": int(self.hparams.num_sampling_steps if num_steps is None else num_steps),
+            "sampler": str(self.hparams.get("sampler", "ddim") if sampler is None else sampler),
+        }
+
     @torch.no_grad()
     def sample_latents(
         self,
@@ -444,10 +462,9 @@ class LatentDiffusionModule(L.LightningModule):
         if not bool(torch.isfinite(self.latent_scale)):
             raise RuntimeError("the latent scale is not fitted: train the model (or call prepare_latents) first")
         conditions = self._raw_conditions(measures, texts)
-        gs = self.hparams.guidance_scale if guidance_scale is None else guidance_scale
-        steps = self.hparams.num_sampling_steps if num_steps is None else num_steps
+        settings = self.sampling_settings(guidance_scale, num_steps, sampler)
+        gs, steps, kind = settings["guidance_scale"], settings["num_steps"], settings["sampler"]
         eta = self.hparams.eta if eta is None else eta
-        kind = self.hparams.get("sampler", "ddim") if sampler is None else sampler
         # A CPU generator: the same seed gives the same noise on every device.
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         chunks = []
@@ -503,6 +520,7 @@ class LatentDiffusionModule(L.LightningModule):
         seed: int,
         guidance_scale: float | None = None,
         num_steps: int | None = None,
+        sampler: SamplerKind | None = None,
     ) -> Policies:
         """:class:`~lightning_pdiff.models.protocols.PolicySource`: one generated policy per elite, conditioned on
         its measures or its label (for the rollout callback and the reconstruction report).
@@ -512,11 +530,13 @@ class LatentDiffusionModule(L.LightningModule):
             seed: Sampling seed.
             guidance_scale: As :meth:`generate` (default: the model's).
             num_steps: As :meth:`generate` (default: the model's).
+            sampler: As :meth:`generate` (default: the model's).
 
         Returns:
             ``(params (m, P), obs_mean (m, obs), obs_var (m, obs))`` in archive units.
         """
         conditions = elites[self.conditioner.batch_key]
         kind = "measures" if self.hparams.conditioning == "measures" else "texts"
-        out = self.generate(**{kind: conditions}, guidance_scale=guidance_scale, num_steps=num_steps, seed=seed)
+        out = self.generate(**{kind: conditions}, guidance_scale=guidance_scale, num_steps=num_steps, sampler=sampler,
+                            seed=seed)
         return out.params, out.obs_mean, out.obs_var

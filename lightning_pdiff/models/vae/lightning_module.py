@@ -11,7 +11,9 @@ import torch
 
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule, record_archive
+from lightning_pdiff.models.checkpoints import check_checkpoint_finite, restoring_from
 from lightning_pdiff.models.compression import count_parameters
+from lightning_pdiff.models.hparams import checkpoint_arguments
 from lightning_pdiff.models.optim import LRSchedule, scheduled
 from lightning_pdiff.models.protocols import Policies, PolicySource
 from lightning_pdiff.models.vae.loss import VAELoss, VAELossTerms
@@ -129,8 +131,6 @@ class VAEModule(L.LightningModule):
         """The constructor arguments a checkpoint's hyperparameters describe: its entries that are arguments
         (without e.g. LightningCLI's private ``_instantiator``), and for an argument of :data:`PAPER_SETTINGS` that
         the checkpoint predates, the value it was trained with rather than today's default."""
-        from lightning_pdiff.models.hparams import checkpoint_arguments
-
         return checkpoint_arguments(cls, hparams, PAPER_SETTINGS)
 
     @classmethod
@@ -157,8 +157,6 @@ class VAEModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse NaN/Inf weights or optimizer states wherever a checkpoint is loaded (``--ckpt_path`` resume,
         ``load_from_checkpoint``): training on would spread them to every weight."""
-        from lightning_pdiff.models.loading import check_checkpoint_finite, restoring_from
-
         check_checkpoint_finite(restoring_from(self), checkpoint)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
