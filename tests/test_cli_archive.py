@@ -16,6 +16,10 @@ def test_info_json(archive_files, capsys, small_archive):
     assert info["num_elites"] == 40 and info["measure_dim"] == 2
     assert (info["obs_dim"], info["action_dim"], info["num_params"]) == (17, 6, 19_596)
     assert info["coverage"] == small_archive.coverage
+    import hashlib
+
+    # The checksum a regenerated (not shipped) archive is compared with: the file's own SHA-256.
+    assert info["sha256"] == hashlib.sha256(archive_files["native"].read_bytes()).hexdigest()
 
 
 def test_info_text(archive_files, capsys):

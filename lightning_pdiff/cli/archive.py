@@ -19,6 +19,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     archive = read(args, args.path)
     summary = archive.summary()
     summary["file_bytes"] = Path(args.path).stat().st_size
+    summary["sha256"] = file_sha256(args.path)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -37,9 +38,21 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"env           {env['name']} / {env['backend']} / {env['episode_length']} steps" if env else "env           unknown",
         f"labels        {'yes' if summary['has_labels'] else 'no'}",
         f"size          {summary['file_bytes']:,} bytes on disk, {summary['array_bytes']:,} bytes as float32",
+        f"sha256        {summary['sha256']}",
     ]
     print("\n".join(lines))
     return 0
+
+
+def file_sha256(path: str | Path, block: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes (hex): what an archive that is not shipped is checked against once regenerated."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
