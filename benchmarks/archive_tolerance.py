@@ -212,6 +212,10 @@ def _plot(rows: list[dict[str, Any]], archive: Any, path: Path) -> None:
                    color="grey", ls=":", label="noise floor")
         ax.axhline(0.9, color="red", ls="--", lw=0.8, label="0.9")
         ax.set_xscale("log")
+        ticks = [0.01, 0.03, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
+        lo, hi = ax.get_xlim()
+        ax.set_xticks([t for t in ticks if lo <= t <= hi], [f"{t:g}" for t in ticks if lo <= t <= hi])
+        ax.minorticks_off()
         ax.set_xlabel("RMS parameter error (per-parameter std units)")
         ax.set_ylabel(metric.replace("_", " "))
         ax.grid(alpha=0.3)
