@@ -160,12 +160,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
     have = {r["name"] for r in done}
     rows = list(done)
 
-    jobs: list[tuple[str, Any]] = []
-    for kind in ns.kinds:
-        for s in ns.scales or DEFAULT_SCALES[kind]:
-            jobs.append((f"{kind} {s:g}", lambda kind=kind, s=s: Perturbed(kind, s, geometry, ns.seed)))
-    for ckpt in ns.checkpoint:
-        jobs.append((f"model {ckpt}", lambda ckpt=ckpt: Recorded(_model_source(ckpt))))
+    # Models first, then the perturbations from the smallest scale up: a run cut short keeps the rows that matter.
+    jobs: list[tuple[str, Any]] = [(f"model {c}", lambda c=c: Recorded(_model_source(c))) for c in ns.checkpoint]
+    scales = sorted({(s, kind) for kind in ns.kinds for s in (ns.scales or DEFAULT_SCALES[kind])})
+    for s, kind in scales:
+        jobs.append((f"{kind} {s:g}", lambda kind=kind, s=s: Perturbed(kind, s, geometry, ns.seed)))
     for name, make in jobs:
         if name in have:
             continue

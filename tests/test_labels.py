@@ -115,6 +115,13 @@ def test_label_command_rolls_out_and_writes_research_json(tmp_path):
     assert sorted(labels, key=int) == [str(i) for i in range(6)]
     assert all(behaviour_of("walker2d", v) is not None for v in labels.values())
     assert main(["archive", "label", str(path), "--out", str(out)]) == 2  # never overwrites unasked
+    coarse = tmp_path / "coarse.json"
+    assert main(["archive", "label", str(path), "--out", str(coarse), "--episodes", "2", "--level", "coarse"]) == 0
+    from lightning_pdiff.qd.labels import read_thresholds, thresholds_path
+
+    t = read_thresholds(thresholds_path(coarse))
+    assert t.level == "coarse" and t.height_edges == ()
+    assert all(behaviour_of("walker2d", v).height == "" for v in json.loads(coarse.read_text()).values())
 
 
 def test_label_command_propagates_hand_written_labels(tmp_path, capsys):

@@ -144,7 +144,7 @@ def cmd_label(args: argparse.Namespace) -> int:
         _kept_without(out, meta)
         write_atomic(meta, json.dumps({"propagated_from": str(args.from_json), "hand_labelled": len(given)}))
     else:
-        labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed)
+        labels, thresholds = label_archive(archive, episodes=args.episodes, seed=args.seed, level=args.level)
         save_labels_json(labels, out)
         _kept_without(out, meta)
         write_atomic(meta, json.dumps(dataclasses.asdict(thresholds), indent=1))
@@ -208,6 +208,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     lab.add_argument("--out", required=True, help="labels JSON ({elite index: label})")
     lab.add_argument("--episodes", type=int, default=4)
     lab.add_argument("--seed", type=int, default=0)
+    lab.add_argument("--level", choices=("fine", "coarse"), default="fine",
+                     help="fine: speed quintiles, gait and posture; coarse: direction, speed terciles and gait")
     lab.add_argument("--from-json", metavar="HAND.json",
                      help="hand-written labels {elite index: label} for some elites; every other elite gets the "
                           "label of the nearest labelled elite in measure space (no rollouts)")
