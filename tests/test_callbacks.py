@@ -1,8 +1,9 @@
 """RolloutEvaluation in real ``pdiff fit`` runs (console entry point in a subprocess, tiny walker2d archive):
-what reaches TensorBoard, resuming a killed fit, and DDP on 2 CPU processes.
+what reaches TensorBoard, resuming a killed fit, resuming with ``weights_only``, and DDP on 2 CPU processes (the
+VAE, a measure-conditioned LDM, and a text LDM with its encoder fine-tuned or frozen).
 
-Every run uses tests/conf/vae_tiny.yaml, so every process compiles (or loads from the persistent JAX cache) the
-same rollout: chunks of 4 policies, 2 episodes of 50 steps.
+Every run uses tests/conf/vae_tiny.yaml or tests/conf/ldm_tiny.yaml, so every process compiles (or loads from the
+persistent JAX cache) the same rollout: chunks of 4 policies, 2 episodes of 50 steps.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,6 +22,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import TINY_T5
 from lightning.pytorch.core.saving import load_hparams_from_yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
@@ -31,6 +34,7 @@ pytestmark = pytest.mark.slow
 
 TESTS = Path(__file__).resolve().parent
 TINY_CONFIG = TESTS / "conf" / "vae_tiny.yaml"
+LDM_CONFIG = TESTS / "conf" / "ldm_tiny.yaml"
 N_ELITES, BATCH, VAL_FRACTION = 30, 8, 0.2  # the archive below; batch and split as in the tiny config
 RUN = Path("logs") / "vae_tiny"  # the tiny config's trainer.default_root_dir: version_N/ and checkpoints/
 STEPS_PER_EPOCH = math.ceil((N_ELITES - math.ceil(N_ELITES * VAL_FRACTION)) / BATCH)
@@ -51,24 +55,25 @@ def archive_path(tmp_path_factory) -> Path:
     return save_archive(archive, tmp_path_factory.mktemp("archive") / "walker2d_tiny.safetensors")
 
 
-def _env() -> dict[str, str]:
+def _env(**extra: str) -> dict[str, str]:
     # One torch thread per process: 2 shared cores, and the same CPU kernels in single- and multi-process runs.
     path = os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p)
-    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path, **extra}
 
 
-def _command(subcommand: str, archive: Path, *extra: str) -> list[str]:
+def _command(subcommand: str, archive: Path, *extra: str, config: Path = TINY_CONFIG) -> list[str]:
     return [
-        sys.executable, "-m", "lightning_pdiff.cli.main", subcommand, "--config", str(TINY_CONFIG),
+        sys.executable, "-m", "lightning_pdiff.cli.main", subcommand, "--config", str(config),
         f"--data.init_args.archive_path={archive}", *extra,
     ]
 
 
-def _start(cwd: Path, cmd: list[str], log_name: str) -> tuple[subprocess.Popen, Path]:
+def _start(cwd: Path, cmd: list[str], log_name: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, Path]:
     log = cwd / log_name
     with open(log, "w") as f:
         # Own process group, so a hung DDP run (rank 0 and the rank it launched) can be killed as a whole.
-        proc = subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env or _env(), stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)
     return proc, log
 
 
@@ -80,10 +85,12 @@ def _kill_group(proc: subprocess.Popen) -> None:
     proc.wait()
 
 
-def _run(cwd: Path, cmd: list[str], log_name: str, timeout: float = TIMEOUT_S) -> tuple[int, str]:
-    """Run ``cmd`` in ``cwd`` to completion: (exit code, output); a test failure if it hangs."""
+def _run(cwd: Path, cmd: list[str], log_name: str, timeout: float = TIMEOUT_S,
+         env: dict[str, str] | None = None) -> tuple[int, str]:
+    """Run ``cmd`` in ``cwd`` (environment ``env``, default :func:`_env`) to completion: (exit code, output); a test
+    failure if it hangs."""
     cwd.mkdir(parents=True, exist_ok=True)
-    proc, log = _start(cwd, cmd, log_name)
+    proc, log = _start(cwd, cmd, log_name, env)
     try:
         rc = proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -92,9 +99,10 @@ def _run(cwd: Path, cmd: list[str], log_name: str, timeout: float = TIMEOUT_S) -
     return rc, log.read_text()
 
 
-def pdiff(cwd: Path, cmd: list[str], log_name: str = "pdiff.log", timeout: float = TIMEOUT_S) -> str:
+def pdiff(cwd: Path, cmd: list[str], log_name: str = "pdiff.log", timeout: float = TIMEOUT_S,
+          env: dict[str, str] | None = None) -> str:
     """Run ``cmd`` in ``cwd``; its output, or a test failure with the output's tail."""
-    rc, out = _run(cwd, cmd, log_name, timeout)
+    rc, out = _run(cwd, cmd, log_name, timeout, env)
     if rc != 0:
         pytest.fail(f"{' '.join(cmd[3:5])} exited with {rc}:\n{out[-4000:]}")
     return out
@@ -200,6 +208,20 @@ def test_killed_fit_resumes_from_its_last_checkpoint(tmp_path, archive_path):
     assert len(ea.Scalars("rollout/reward_ratio")) == 1
 
 
+def test_resume_restores_the_checkpoint_with_weights_only(tmp_path, fitted, archive_path):
+    """``--ckpt_path last`` is read with ``torch.load(weights_only=True)``: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD, which
+    turns off every load that leaves ``weights_only`` unset (and warns), changes nothing."""
+    shutil.copytree(fitted / "logs", tmp_path / "logs")
+    checkpoints = tmp_path / RUN / "checkpoints"
+    assert checkpoint_position(checkpoints / "last.ckpt") == (1, 2 * STEPS_PER_EPOCH)
+    out = pdiff(tmp_path, _command("fit", archive_path, "--trainer.max_epochs=3", "--ckpt_path=last"),
+                "resumed.log", env=_env(TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD="1"))
+    assert f"Restored all states from the checkpoint at {checkpoints / 'last.ckpt'}" in out
+    assert "weights_only" not in out, out[-3000:]
+    # One more epoch. (Lightning writes it as last-v1.ckpt here: the copied checkpoint names another folder.)
+    assert checkpoint_position(checkpoints / "latest-epoch0002.ckpt") == (2, 3 * STEPS_PER_EPOCH)
+
+
 # ------------------------------------------------------------------------------------------ DDP
 def _probe_records(folder: Path) -> dict[tuple[str, int, int], dict]:
     """``(fn, epoch, rank) -> record`` from tests/ddp_probe.py's files."""
@@ -210,18 +232,16 @@ def _probe_records(folder: Path) -> dict[tuple[str, int, int], dict]:
     return records
 
 
-def test_ddp_rollouts_are_identical_on_both_ranks_and_equal_single_process(tmp_path, archive_path):
-    probe = '{"class_path": "ddp_probe.RolloutProbe", "init_args": {"out_dir": "probe"}}'
-    pdiff(tmp_path, _command("fit", archive_path, "--trainer.strategy=ddp", "--trainer.devices=2",
-                             f"--trainer.callbacks+={probe}"), "ddp_fit.log")
-    # The same last checkpoint, validated by one process (current_epoch 0 there, so every_n_epochs 1 fires).
-    pdiff(tmp_path, _command("validate", archive_path, "--trainer.logger=false", "--ckpt_path=last",
-                             f"--trainer.callbacks+={probe}"), "single_validate.log")
-    assert checkpoint_position(tmp_path / RUN / "checkpoints" / "last.ckpt")[0] == 1
+PROBE = '{"class_path": "ddp_probe.RolloutProbe", "init_args": {"out_dir": "probe"}}'
 
-    records = _probe_records(tmp_path / "probe")
-    assert set(records) == {("fit", e, r) for e in (0, 1) for r in (0, 1)} | {("validate", 0, 0)}
-    for epoch in (0, 1):
+
+def _check_ddp_rollouts(run: Path, epochs: int) -> None:
+    """The probe's records of a 2-process fit of ``epochs`` epochs and of a single-process ``validate`` of its last
+    checkpoint: each epoch's rollout metrics are the same on both ranks, the single process's equal the last
+    epoch's bit for bit, and TensorBoard (rank 0) holds the logged values."""
+    records = _probe_records(run / "probe")
+    assert set(records) == {("fit", e, r) for e in range(epochs) for r in (0, 1)} | {("validate", 0, 0)}
+    for epoch in range(epochs):
         rank0, rank1 = records[("fit", epoch, 0)], records[("fit", epoch, 1)]
         assert rank0["world_size"] == rank1["world_size"] == 2
         assert set(rank0["computed"]) == set(ROLLOUT_METRICS)
@@ -229,11 +249,40 @@ def test_ddp_rollouts_are_identical_on_both_ranks_and_equal_single_process(tmp_p
         assert rank0["logged"] == rank1["logged"], f"epoch {epoch}: ranks logged different values"
         for name, value in rank0["computed"].items():
             assert rank0["logged"][f"rollout/{name}"] == float(np.float32(value))
-    single = records[("validate", 0, 0)]
+    single, last = records[("validate", 0, 0)], records[("fit", epochs - 1, 0)]
     assert single["world_size"] == 1
     # Bit for bit: each policy sits at the same position of the same fixed-size slice with 1 or 2 processes.
-    assert single["computed"] == records[("fit", 1, 0)]["computed"]
-    # The TensorBoard log (rank 0) holds the same values.
-    ea = events(tmp_path / RUN / "version_0")
-    for name, value in records[("fit", 1, 0)]["logged"].items():
+    assert single["computed"] == last["computed"]
+    ea = events(max(run.glob("logs/*/version_0")))
+    for name, value in last["logged"].items():
         assert ea.Scalars(name)[-1].value == value
+
+
+def test_ddp_rollouts_are_identical_on_both_ranks_and_equal_single_process(tmp_path, archive_path):
+    pdiff(tmp_path, _command("fit", archive_path, "--trainer.strategy=ddp", "--trainer.devices=2",
+                             f"--trainer.callbacks+={PROBE}"), "ddp_fit.log")
+    # The same last checkpoint, validated by one process (current_epoch 0 there, so every_n_epochs 1 fires).
+    pdiff(tmp_path, _command("validate", archive_path, "--trainer.logger=false", "--ckpt_path=last",
+                             f"--trainer.callbacks+={PROBE}"), "single_validate.log")
+    assert checkpoint_position(tmp_path / RUN / "checkpoints" / "last.ckpt")[0] == 1
+    _check_ddp_rollouts(tmp_path, epochs=2)
+
+
+#: tests/conf/ldm_tiny.yaml as a text LDM on a tiny random T5, fine-tuned end to end (the default text_lr). A frozen
+#: encoder (text_lr 0) passes too (+2.5 min on 2 busy cores); what DDP needs of it is in test_ldm.py's
+#: test_every_trainable_parameter_gets_a_gradient_in_every_step.
+TEXT_LDM = ("--model.init_args.conditioning=text", f"--model.init_args.text_encoder_config={json.dumps(TINY_T5)}",
+            "--data.init_args.use_labels=true")
+
+
+@pytest.mark.parametrize("extra", [pytest.param((), id="measures"), pytest.param(TEXT_LDM, id="text")])
+def test_ldm_ddp_rollouts_equal_single_process(tmp_path, tiny_models, extra):
+    """A 1-epoch LDM fit on 2 processes (DDP refuses to train when a trainable parameter gets no gradient, e.g. the
+    UNet's queries of attention over one key), then its checkpoint validated by one process."""
+    args = (f"--model.init_args.vae_checkpoint={tiny_models['vae']}", *extra, f"--trainer.callbacks+={PROBE}")
+    archive = tiny_models["archive"]
+    pdiff(tmp_path, _command("fit", archive, *args, "--trainer.strategy=ddp", "--trainer.devices=2",
+                             config=LDM_CONFIG), "ddp_fit.log")
+    pdiff(tmp_path, _command("validate", archive, *args, "--trainer.logger=false", "--ckpt_path=last",
+                             config=LDM_CONFIG), "single_validate.log")
+    _check_ddp_rollouts(tmp_path, epochs=1)

@@ -355,6 +355,55 @@ def test_text_conditioned_module_trains_its_encoder_with_its_own_learning_rate(l
         model.generate(measures=torch.rand(2, 2))
 
 
+#: LDMs on the default three-level UNet (its middle map is 1x1), and the parameters each holds fixed because no step
+#: can give them a gradient: the queries of attention over one key (and the cross-attention's pre-norm, which then
+#: only shapes those queries), and a null token that is never swapped in.
+MEASURES = dict(measure_dim=2, measure_hidden=16)
+TEXT = dict(conditioning="text", text_encoder_config=TINY_T5)
+ONE_KEY = {"mid_attn.blocks.0.self_attn.to_q.weight"}
+ONE_TOKEN = ONE_KEY | {f"mid_attn.blocks.0.{n}" for n in ("cross_attn.to_q.weight", "norm2.weight", "norm2.bias")}
+FIXED_PARAMETERS = {
+    "measures": (MEASURES, {"diffusion.unet." + n for n in ONE_TOKEN}),
+    "measures_no_dropout": ({**MEASURES, "cond_dropout": 0.0},
+                            {"diffusion.unet." + n for n in ONE_TOKEN} | {"diffusion.conditioner.null_token"}),
+    "text": (TEXT, {"diffusion.unet." + n for n in ONE_KEY}),
+    "text_frozen": ({**TEXT, "text_lr": 0.0}, {"diffusion.unet." + n for n in ONE_KEY}),
+}
+
+
+@pytest.mark.parametrize("kind", list(FIXED_PARAMETERS))
+def test_every_trainable_parameter_gets_a_gradient_in_every_step(ldm_data, kind):
+    """What DDP needs without ``find_unused_parameters``. The fixed parameters change no output, and the optimizer
+    still lists them (a resume matches optimizer states to parameters by position)."""
+    archive_path, vae_ckpt = ldm_data
+    kwargs, expected = FIXED_PARAMETERS[kind]
+    model = LatentDiffusionModule(str(vae_ckpt), num_train_steps=100, lr_schedule="constant", **kwargs,
+                                  **{**TINY_UNET, "channel_mult": (1, 2, 4)})
+    elsewhere = {"vae."} | ({"diffusion.conditioner.encoder."} if kind == "text_frozen" else set())
+    fixed = {n for n, p in model.named_parameters() if not p.requires_grad and not n.startswith(tuple(elsewhere))}
+    assert fixed == expected
+    _randomised(model.unet)
+    model.train()
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(4, *model.latent_shape, generator=g)
+    conditions = ["walk", "run fast", "hop", "walk"] if "text" in kind else torch.rand(4, 2, generator=g)
+    for seed in range(3):  # batches with and without a dropped condition
+        model.zero_grad()
+        model.diffusion.loss(z, conditions, generator=torch.Generator().manual_seed(seed)).backward()
+        assert [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None] == []
+    model.eval()  # no dropout in the text encoder, whose random numbers do not come from the generator
+    with torch.no_grad():
+        before = model.diffusion.loss(z, conditions, generator=torch.Generator().manual_seed(0))
+        for name, p in model.named_parameters():
+            if name in fixed:
+                p.normal_()
+        assert torch.equal(model.diffusion.loss(z, conditions, generator=torch.Generator().manual_seed(0)), before)
+    optimizer = model.configure_optimizers()
+    optimizer = optimizer["optimizer"] if isinstance(optimizer, dict) else optimizer
+    listed = {id(p) for group in optimizer.param_groups for p in group["params"]}
+    assert all(id(p) in listed for n, p in model.named_parameters() if n in fixed)
+
+
 def test_fourier_measure_encoder_and_cosine_schedule_train_and_reload(ldm_data, tmp_path):
     archive_path, vae_ckpt = ldm_data
     model = LatentDiffusionModule(

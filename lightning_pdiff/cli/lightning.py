@@ -96,7 +96,19 @@ def log_name(root: str | None) -> str:
 
 class PdiffCLI(LightningCLI):
     """LightningCLI with the data -> model links and the shared callbacks of this project, and a ``--ckpt_path``
-    file checked before anything is built (readable with ``weights_only``, no NaN/Inf weights or optimizer states)."""
+    file checked before anything is built (readable with ``weights_only``, no NaN/Inf weights or optimizer states)
+    and then restored with ``weights_only=True`` (``--weights_only`` of every subcommand defaults to true)."""
+
+    def setup_parser(
+        self, add_subcommands: bool, main_kwargs: dict[str, Any], subparser_kwargs: dict[str, Any]
+    ) -> None:
+        super().setup_parser(add_subcommands, main_kwargs, subparser_kwargs)
+        if add_subcommands:
+            # Lightning leaves `weights_only` to torch.load, whose default is False before torch 2.6 (with a
+            # FutureWarning) and anywhere TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD is set: a resume would run whatever code a
+            # checkpoint file holds. Ours hold only tensors, numbers, strings and containers of them (the model's
+            # and optimizer's states, the loops', the callbacks', the hyperparameters), which weights_only reads.
+            self.parser.set_defaults({f"{name}.weights_only": True for name in self.subcommands()})
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         for name, compute in DATA_LINKS.items():

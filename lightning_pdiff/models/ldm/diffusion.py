@@ -42,6 +42,10 @@ class LatentDiffusion(nn.Module):
         self.conditioner = conditioner
         self.schedule = schedule
         self.cond_dropout = cond_dropout
+        if cond_dropout == 0:
+            # Never swapped in, the null condition gets no gradient: held fixed, as DDP needs a gradient of every
+            # trainable parameter in every step.
+            conditioner.null_token.requires_grad_(False)
         # Counts optimisation passes that trained the null condition; saved, so a checkpoint knows whether
         # guidance means anything.
         self.register_buffer("null_condition_updates", torch.zeros((), dtype=torch.long))

@@ -224,6 +224,7 @@ class LatentDiffusionModule(L.LightningModule):
             transformer_depth=transformer_depth,
             dropout=dropout,
             condition_embedding=condition_embedding,
+            one_token_condition=conditioning == "measures",
             **(unet_options or {}),
         )
         schedule = DDPMScheduler(num_train_steps, beta_schedule, beta_start, beta_end, prediction_type)
@@ -393,7 +394,11 @@ class LatentDiffusionModule(L.LightningModule):
         if isinstance(self.conditioner, TextConditioner):
             text_params = list(self.conditioner.encoder.parameters())
         text_ids = {id(p) for p in text_params}
-        main = [p for p in self.diffusion.parameters() if id(p) not in text_ids and p.requires_grad]
+        # Every parameter but the text encoder's, also those held fixed because they can never get a gradient (the
+        # UNet's queries of one-key attention, an untrained null token): AdamW skips a parameter without a gradient,
+        # and the group keeps the layout of checkpoints written before they were fixed (a resume matches
+        # optimizer states to parameters by position).
+        main = [p for p in self.diffusion.parameters() if id(p) not in text_ids]
         text_params = [p for p in text_params if p.requires_grad]  # none when the encoder is frozen
         groups: list[dict[str, Any]] = [{"params": main, "lr": self.hparams.lr}]
         if text_params:

@@ -172,16 +172,24 @@ class Attention(nn.Module):
         dim: Query (and output) size.
         context_dim: Key/value input size.
         num_heads: Heads; ``dim`` must be divisible by it.
+        one_key: Every call attends to a single key (self-attention on a 1x1 map, cross-attention to a one-token
+            condition). Softmax over one key is 1, so the output is that key's value whatever the queries: the
+            query projection can never get a gradient and is held fixed (``requires_grad`` off), since DDP waits
+            for a gradient of every trainable parameter. It stays in the state dict (checkpoints, and the research
+            network's parameter count), and a call with more keys is refused rather than run with a fixed query.
     """
 
-    def __init__(self, dim: int, context_dim: int, num_heads: int) -> None:
+    def __init__(self, dim: int, context_dim: int, num_heads: int, one_key: bool = False) -> None:
         super().__init__()
         if dim % num_heads:
             raise ValueError(f"num_heads={num_heads} does not divide the attention width {dim}")
         self.num_heads = num_heads
+        self.one_key = one_key
         self.to_q = nn.Linear(dim, dim, bias=False)
         self.to_kv = nn.Linear(context_dim, 2 * dim, bias=False)
         self.to_out = nn.Linear(dim, dim)
+        if one_key:
+            self.to_q.requires_grad_(False)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Attend.
@@ -195,6 +203,10 @@ class Attention(nn.Module):
             ``(B, Nq, dim)``.
         """
         b, nq, d = x.shape
+        if self.one_key and context.shape[1] != 1:
+            raise ValueError(
+                f"this attention was built for one key (its query projection is fixed), got {context.shape[1]}"
+            )
         if context.shape[1] == 1:
             # Softmax over a single key is 1: the output is that key's value for every query (self-attention on
             # a 1x1 map, cross-attention to one measure token). Exact, and it skips the query/key projections.
@@ -209,12 +221,26 @@ class Attention(nn.Module):
 
 
 class TransformerBlock(nn.Module):
-    """Pre-norm self-attention, cross-attention to the condition, and a GELU feed-forward, each residual."""
+    """Pre-norm self-attention, cross-attention to the condition, and a GELU feed-forward, each residual.
 
-    def __init__(self, dim: int, d_cond: int, num_heads: int) -> None:
+    Args:
+        dim: Token size (the map's channels).
+        d_cond: Condition token size.
+        num_heads: Attention heads.
+        one_position: The map is 1x1: self-attention has one key (see :class:`Attention`'s ``one_key``).
+        one_token_condition: Every condition is one token: cross-attention has one key, and its pre-norm
+            (``norm2``), which then only gives the queries their shape, is held fixed too.
+    """
+
+    def __init__(
+        self, dim: int, d_cond: int, num_heads: int, one_position: bool = False, one_token_condition: bool = False
+    ) -> None:
         super().__init__()
-        self.norm1, self.self_attn = nn.LayerNorm(dim), Attention(dim, dim, num_heads)
-        self.norm2, self.cross_attn = nn.LayerNorm(dim), Attention(dim, d_cond, num_heads)
+        self.norm1, self.self_attn = nn.LayerNorm(dim), Attention(dim, dim, num_heads, one_key=one_position)
+        self.norm2 = nn.LayerNorm(dim)
+        self.cross_attn = Attention(dim, d_cond, num_heads, one_key=one_token_condition)
+        if one_token_condition:
+            self.norm2.requires_grad_(False)
         self.norm3 = nn.LayerNorm(dim)
         self.ff = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
@@ -227,15 +253,26 @@ class TransformerBlock(nn.Module):
 
 
 class SpatialTransformer(nn.Module):
-    """Transformer blocks over the ``H * W`` positions of a feature map, conditioned by cross-attention."""
+    """Transformer blocks over the ``H * W`` positions of a feature map, conditioned by cross-attention
+    (``one_position``, ``one_token_condition``: see :class:`TransformerBlock`)."""
 
     def __init__(
-        self, channels: int, d_cond: int, num_heads: int, norm_groups: int, depth: int = 1, zero_init: bool = True
+        self,
+        channels: int,
+        d_cond: int,
+        num_heads: int,
+        norm_groups: int,
+        depth: int = 1,
+        zero_init: bool = True,
+        one_position: bool = False,
+        one_token_condition: bool = False,
     ) -> None:
         super().__init__()
         self.norm = _group_norm(norm_groups, channels)
         self.proj_in = nn.Linear(channels, channels)
-        self.blocks = nn.ModuleList(TransformerBlock(channels, d_cond, num_heads) for _ in range(depth))
+        self.blocks = nn.ModuleList(
+            TransformerBlock(channels, d_cond, num_heads, one_position, one_token_condition) for _ in range(depth)
+        )
         self.proj_out = _maybe_zero(nn.Linear(channels, channels), zero_init)
 
     def forward(self, x: torch.Tensor, cond: Condition) -> torch.Tensor:
@@ -332,6 +369,11 @@ class ConditionalUNet(nn.Module):
         zero_init: Zero-initialise the layers that end residual branches (ResBlocks' second layers, the
             transformer's output projection) and the output layer; False keeps PyTorch's default initialisation
             (the research code).
+        one_token_condition: Every condition is one token (measure conditioning, guided or not). Attention over
+            one key does not read its queries, so the cross-attention's query projection and pre-norm are held
+            fixed (as the self-attention's query projection always is on a 1x1 middle map, e.g. at paper sizes):
+            every trainable parameter then gets a gradient in every step, which DDP requires without
+            ``find_unused_parameters``. The fixed parameters stay in the state dict.
     """
 
     def __init__(
@@ -352,6 +394,7 @@ class ConditionalUNet(nn.Module):
         resample: Resample = "2x2",
         spatial_layers: SpatialLayers = "auto",
         zero_init: bool = True,
+        one_token_condition: bool = False,
     ) -> None:
         super().__init__()
         if not channel_mult or min(channel_mult) < 1 or num_res_blocks < 1 or model_channels < 1:
@@ -405,7 +448,10 @@ class ConditionalUNet(nn.Module):
                 self.downsamples.append(nn.Identity())
 
         self.mid_in = res_block(ch, ch, sizes[-1])
-        self.mid_attn = SpatialTransformer(ch, d_cond, num_heads, norm_groups, transformer_depth, zero_init)
+        self.mid_attn = SpatialTransformer(
+            ch, d_cond, num_heads, norm_groups, transformer_depth, zero_init,
+            one_position=sizes[-1] == 1, one_token_condition=one_token_condition,
+        )
         self.mid_out = res_block(ch, ch, sizes[-1]) if mid_res_blocks == 2 else None
 
         self.up_blocks = nn.ModuleList()
