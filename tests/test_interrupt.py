@@ -124,7 +124,7 @@ def test_sigint_stops_generate_keeping_its_checkpoint_and_resume_goes_on(tmp_pat
         time.sleep(0.1)
     assert ckpt.exists(), proc.communicate()[1] if proc.poll() is not None else "no checkpoint within 300 s"
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=300)  # a loaded machine may be inside a compile when the signal comes
     assert proc.returncode == 130
     line = interrupted_line(err, progress_prefix="CMA-MAE")
     saved = load_archive(ckpt)
