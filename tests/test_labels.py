@@ -45,13 +45,17 @@ def test_every_paraphrase_maps_back_to_its_class():
     assert isinstance(behaviour_of("walker2d", "fall over"), Behaviour)
 
 
-def test_an_archive_gets_balanced_words_and_many_distinct_labels():
+def _random_features(n: int = 1000):
+    """Labelling features of ``n`` made-up elites: measures, speeds, lengths (10% fall early), heights, pitches."""
     rng = np.random.default_rng(0)
-    n = 1000
     measures = rng.uniform(0.0, 1.0, (n, 2))
     speeds = rng.uniform(-0.5, 3.0, n)
     lengths = np.where(rng.random(n) < 0.1, 100.0, 1000.0)
-    heights, pitches = rng.normal(1.15, 0.05, n), rng.normal(-0.1, 0.2, n)
+    return measures, speeds, lengths, rng.normal(1.15, 0.05, n), rng.normal(-0.1, 0.2, n)
+
+
+def test_an_archive_gets_balanced_words_and_many_distinct_labels():
+    measures, speeds, lengths, heights, pitches = _random_features()
     labels, classes, t = label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches)
     assert len(set(labels)) >= 60 and len(set(classes)) >= 30
     standing_forward = [c for c, ln, s in zip(classes, lengths, speeds) if ln == 1000 and s > 0.1]
@@ -67,12 +71,7 @@ def test_the_coarse_level_has_speed_terciles_and_no_posture(tmp_path):
 
     from lightning_pdiff.qd.labels import read_thresholds
 
-    rng = np.random.default_rng(0)
-    n = 1000
-    measures = rng.uniform(0.0, 1.0, (n, 2))
-    speeds = rng.uniform(-0.5, 3.0, n)
-    lengths = np.where(rng.random(n) < 0.1, 100.0, 1000.0)
-    heights, pitches = rng.normal(1.15, 0.05, n), rng.normal(-0.1, 0.2, n)
+    measures, speeds, lengths, heights, pitches = _random_features()
     fine, fine_classes, _ = label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches)
     labels, classes, t = label_behaviours("walker2d", measures, speeds, lengths, 1000, heights, pitches,
                                           LabelThresholds(level="coarse"))
