@@ -118,7 +118,10 @@ def test_sigint_stops_generate_keeping_its_checkpoint_and_resume_goes_on(tmp_pat
     out = tmp_path / "hopper.safetensors"
     ckpt = tmp_path / "hopper.ckpt.safetensors"
     cmd = [sys.executable, "-m", "lightning_pdiff.cli.main", *GENERATE, "--iterations", "10000", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    # A shell starts background jobs with SIGINT ignored, and Python keeps an ignored SIGINT ignored: give the child
+    # the default disposition, as an interactive `pdiff` has, whatever runs this test.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
