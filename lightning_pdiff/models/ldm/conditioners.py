@@ -503,11 +503,8 @@ class TextConditioner(Conditioner):
             ids, mask = self.tokenize([text])
             self._hidden[text] = self.encoder(input_ids=ids, attention_mask=mask).last_hidden_state[0].float().cpu()
         states = [self._hidden[t] for t in texts]
-        length = max(h.shape[0] for h in states)
-        hidden = torch.zeros(len(states), length, self.hidden_size)
-        mask = torch.zeros(len(states), length, dtype=torch.bool)
-        for i, h in enumerate(states):
-            hidden[i, : h.shape[0]] = h
-            mask[i, : h.shape[0]] = True
+        hidden = nn.utils.rnn.pad_sequence(states, batch_first=True)
+        lengths = torch.tensor([h.shape[0] for h in states])
+        mask = torch.arange(hidden.shape[1])[None, :] < lengths[:, None]
         dtype = self.proj.weight.dtype
         return hidden.to(self.device, dtype), mask.to(self.device)
