@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import pickle
+import struct
 
 import numpy as np
 import pandas as pd
@@ -246,3 +248,37 @@ def test_wrong_shapes_are_refused(small_archive):
             spec=small_archive.spec,
             grid=small_archive.grid,
         )
+
+
+def test_compressed_storage_is_lossless_smaller_and_standard_safetensors(tmp_path, small_archive):
+    from safetensors import safe_open
+
+    # Elites of one archive share each parameter's scale: what the parameter-major byte planes exploit.
+    rng = np.random.default_rng(0)
+    a = small_archive.select(range(len(small_archive)))
+    a.params = (rng.normal(size=a.params.shape[1]) * (1 + 0.01 * rng.normal(size=a.params.shape))).astype(np.float32)
+    plain = save_archive(a, tmp_path / "plain.safetensors", param_dtype="float16")
+    packed = save_archive(a, tmp_path / "packed.safetensors", param_dtype="float16", compress=True)
+    back = load_archive(packed)
+    np.testing.assert_array_equal(back.params, load_archive(plain).params)  # bit-exact float16
+    assert back.params.dtype == np.float32 and back.params.flags.writeable
+    assert back.labels == a.labels and back.grid == a.grid and back.metadata == a.metadata
+    assert packed.stat().st_size < 0.9 * plain.stat().st_size
+    with safe_open(str(packed), framework="np") as f:  # still readable by any safetensors reader
+        assert f.metadata()["format_version"] == "2"
+        assert f.get_tensor("params.lzma").dtype == np.uint8
+    # float32 storage round-trips exactly too
+    back32 = load_archive(save_archive(a, tmp_path / "p32.safetensors", compress=True))
+    np.testing.assert_array_equal(back32.params, a.params)
+
+
+def test_corrupt_compressed_parameters_name_the_file(tmp_path, small_archive):
+    path = save_archive(small_archive, tmp_path / "z.safetensors", compress=True)
+    raw = bytearray(path.read_bytes())
+    (n,) = struct.unpack("<Q", raw[:8])
+    begin, end = json.loads(raw[8 : 8 + n])["params.lzma"]["data_offsets"]
+    middle = 8 + n + (begin + end) // 2
+    raw[middle : middle + 16] = bytes(16)  # inside the xz stream
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ArchiveError, match=r"z\.safetensors: compressed parameters"):
+        load_archive(path)

@@ -102,3 +102,26 @@ def test_the_tree_is_lint_clean():
     root = Path(__file__).resolve().parents[1]
     done = subprocess.run([ruff, "check", "--no-cache", str(root)], capture_output=True, text=True, cwd=root)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+#: What a clone may weigh (issue 25): every user downloads it, and a remote GPU run copies it (64 MiB at most).
+TRACKED_TREE_LIMIT_BYTES = 60_000_000
+
+
+def test_the_tracked_tree_stays_under_60_mb():
+    """The files git tracks (a clone's working tree) stay under the limit; the biggest are named if it fails."""
+    root = Path(__file__).resolve().parents[1]
+    git = shutil.which("git")
+    if git is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    listed = subprocess.run([git, "ls-files", "-z"], capture_output=True, cwd=root, check=True).stdout
+    sizes = {}
+    for name in listed.decode().split("\0"):
+        if name and (root / name).is_file():  # a tracked file deleted in the working tree weighs nothing
+            sizes[name] = (root / name).stat().st_size
+    total = sum(sizes.values())
+    biggest = sorted(sizes.items(), key=lambda kv: -kv[1])[:5]
+    assert total <= TRACKED_TREE_LIMIT_BYTES, (
+        f"the tracked tree is {total / 1e6:.1f} MB, over {TRACKED_TREE_LIMIT_BYTES / 1e6:.0f} MB; biggest: "
+        + ", ".join(f"{n} {s / 1e6:.1f} MB" for n, s in biggest)
+    )

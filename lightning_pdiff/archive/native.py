@@ -5,12 +5,24 @@ pickle), any safetensors reader can inspect it, and each array sits at a known o
 instead of read. A 10,000-policy humanoid archive (about 2 GB of float32 parameters) is therefore never copied
 into RAM by loading; rows are read when a data loader asks for them.
 
-Layout (format version 1):
+Layout (format version 1, and 2 for a compressed file):
 
 - tensors ``params`` (N, P) float32 or float16, ``measures`` (N, k), ``objectives`` (N,), ``obs_mean`` and
   ``obs_var`` (N, obs), optionally ``traj_lengths`` (N,) and ``extra.<name>`` (N, ...) per-elite fields;
 - ``__metadata__``: ``{"format": "lightning_pdiff.archive", "format_version": "1", "archive": <JSON>}`` where the
   JSON holds the policy spec, grid, env, labels and free-form metadata.
+
+Compressed files (``compress=True``, format version 2) store ``params`` as one ``params.lzma`` U8 tensor and its
+codec in ``__metadata__["params_codec"]``. The codec is lossless and is chosen for policy parameters:
+
+- the (N, P) matrix is stored parameter-major (each parameter's N values side by side, and elites of one archive
+  mostly share a parameter's scale);
+- its bytes are split into planes, so every high byte (sign, exponent) is next to other high bytes;
+- then LZMA (preset 6) compresses the planes.
+
+For the shipped float16 archives this takes the files to 75% (the 1000-step one, 48.4 -> 36.6 MB) and 69% of their
+size. Decoding costs about 2 s per 50 MB. The low mantissa bytes are close to random, so no lossless coder gets far
+below this. A compressed file is still standard safetensors: any reader sees the U8 blob and the metadata.
 
 The file is written by hand (header then one array at a time) so saving a memory-mapped archive does not
 materialise it either; :func:`save_archive` writes to a temporary file and renames it, so a crash never leaves a
@@ -21,6 +33,7 @@ from __future__ import annotations
 
 import errno
 import json
+import lzma
 import os
 import struct
 from pathlib import Path
@@ -33,7 +46,10 @@ from lightning_pdiff.archive.files import WriteError, atomic_writer
 from lightning_pdiff.archive.spec import PolicySpec
 
 FORMAT_NAME = "lightning_pdiff.archive"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: The params codec of a compressed (version 2) file.
+CODEC_NAME = "planes-lzma"
+_LZMA_PRESET = 6
 SUFFIX = ".safetensors"
 
 _DTYPES = {
@@ -65,6 +81,7 @@ def save_archive(
     path: str | os.PathLike,
     overwrite: bool = False,
     param_dtype: Literal["float32", "float16"] = "float32",
+    compress: bool = False,
 ) -> Path:
     """Write ``archive`` to ``path`` in the native format.
 
@@ -73,6 +90,9 @@ def save_archive(
         path: Destination file (conventionally ``*.safetensors``).
         overwrite: Replace an existing file. Without it an existing file is never touched.
         param_dtype: Storage dtype of ``params``; ``float16`` halves the file, loading restores float32.
+        compress: Store ``params`` losslessly compressed (format version 2, see the module docstring). The file
+            shrinks by a quarter to a third; loading then decodes the parameters into memory instead of mapping
+            them, and compressing takes about 80 s per 50 MB.
 
     Returns:
         The path written.
@@ -86,8 +106,15 @@ def save_archive(
         raise WriteError(path, OSError(errno.EISDIR, "it is a directory"))
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: already exists (pass overwrite=True / --overwrite to replace it)")
+    codec: dict[str, Any] | None = None
+    params_entry: tuple[str, tuple[np.ndarray, np.dtype]]
+    if compress:
+        blob, codec = encode_params(archive.params, np.dtype(param_dtype))
+        params_entry = ("params.lzma", (blob, np.dtype("uint8")))
+    else:
+        params_entry = ("params", (archive.params, np.dtype(param_dtype)))
     arrays: dict[str, tuple[np.ndarray, np.dtype]] = {
-        "params": (archive.params, np.dtype(param_dtype)),
+        params_entry[0]: params_entry[1],
         "measures": (archive.measures, np.dtype("float32")),
         "objectives": (archive.objectives, np.dtype("float32")),
         "obs_mean": (archive.obs_mean, np.dtype("float32")),
@@ -111,10 +138,13 @@ def save_archive(
     header: dict[str, Any] = {
         "__metadata__": {
             "format": FORMAT_NAME,
-            "format_version": str(FORMAT_VERSION),
+            # Uncompressed files stay version 1, so that older releases still read them.
+            "format_version": "2" if compress else "1",
             "archive": json.dumps(doc),
         }
     }
+    if codec is not None:
+        header["__metadata__"]["params_codec"] = json.dumps(codec)
     offset = 0
     for name, (value, dtype) in arrays.items():
         nbytes = int(np.prod(value.shape)) * dtype.itemsize
@@ -193,6 +223,8 @@ def load_archive_native(path: str | os.PathLike, mmap: bool = True) -> Archive:
             with open(path, "rb") as f:
                 f.seek(data_start + begin)
                 arrays[name] = np.frombuffer(f.read(end - begin), dtype=dtype.newbyteorder("<")).reshape(shape)
+    if "params.lzma" in arrays:
+        arrays["params"] = decode_params(path, arrays.pop("params.lzma"), meta.get("params_codec"))
     missing = {"params", "measures", "objectives", "obs_mean", "obs_var"} - arrays.keys()
     if missing:
         raise ArchiveError(f"{path}: missing arrays {sorted(missing)}")
@@ -222,6 +254,55 @@ def load_archive_native(path: str | os.PathLike, mmap: bool = True) -> Archive:
         metadata=doc.get("metadata") or {},
         source=str(path),
     )
+
+
+def encode_params(params: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, dict[str, Any]]:
+    """Compress an (N, P) parameter matrix losslessly at storage ``dtype``: parameter-major byte planes, LZMA.
+
+    Returns:
+        The compressed bytes as a uint8 array, and the codec record that :func:`decode_params` needs.
+    """
+    n, p = params.shape
+    stored = np.asarray(params).astype(dtype.newbyteorder("<"))
+    # (N, P) -> (P, N) -> bytes per value -> (itemsize, P * N): byte plane k holds byte k of every value.
+    planes = np.ascontiguousarray(stored.T).view(np.uint8).reshape(p * n, dtype.itemsize).T
+    blob = lzma.compress(np.ascontiguousarray(planes).tobytes(), format=lzma.FORMAT_XZ, preset=_LZMA_PRESET)
+    codec = {"codec": CODEC_NAME, "dtype": _DTYPES[dtype], "shape": [int(n), int(p)]}
+    return np.frombuffer(blob, dtype=np.uint8), codec
+
+
+def decode_params(path: Path, blob: np.ndarray, raw_codec: Any) -> np.ndarray:
+    """The (N, P) parameters of a compressed file, at their storage dtype (the inverse of :func:`encode_params`).
+
+    Raises:
+        ArchiveError: an unknown or missing codec, or bytes that do not decode to the recorded shape.
+    """
+    try:
+        codec = json.loads(raw_codec)
+        name = codec["codec"]
+        dtype = _NP_DTYPES[codec["dtype"]]
+        n, p = (int(x) for x in codec["shape"])
+    except (TypeError, ValueError, KeyError):
+        raise ArchiveError(f"{path}: compressed parameters without a valid params_codec in the header") from None
+    if name != CODEC_NAME:
+        raise ArchiveError(f"{path}: parameters compressed with {name!r}, which this release cannot read")
+    if n < 0 or p < 0:
+        raise ArchiveError(f"{path}: params_codec has a negative shape {[n, p]}")
+    expected = n * p * dtype.itemsize
+    decoder = lzma.LZMADecompressor(format=lzma.FORMAT_XZ)
+    try:
+        # max_length bounds the output: a damaged or hostile file cannot make the decoder fill the memory.
+        raw = decoder.decompress(blob.tobytes(), max_length=expected + 1)
+    except lzma.LZMAError as e:
+        raise ArchiveError(f"{path}: compressed parameters are corrupt ({e})") from None
+    if len(raw) != expected or not decoder.eof:
+        raise ArchiveError(
+            f"{path}: compressed parameters decode to {len(raw)} bytes{'' if decoder.eof else ' or more'}, "
+            f"expected {expected} for shape {[n, p]}"
+        )
+    planes = np.frombuffer(raw, dtype=np.uint8).reshape(dtype.itemsize, p * n)
+    values = np.ascontiguousarray(planes.T).view(dtype.newbyteorder("<")).reshape(p, n)
+    return np.ascontiguousarray(values.T)
 
 
 def _read_header(path: Path) -> dict[str, Any]:

@@ -59,7 +59,8 @@ def cmd_convert(args: argparse.Namespace) -> int:
     dst = Path(args.dst)
     refuse_existing(dst, args.overwrite)
     archive = read(args, args.src)
-    save_archive(archive, dst, overwrite=args.overwrite, param_dtype="float16" if args.float16 else "float32")
+    save_archive(archive, dst, overwrite=args.overwrite, param_dtype="float16" if args.float16 else "float32",
+                 compress=args.compress)
     print(f"wrote {dst}: {len(archive)} elites, {archive.spec.num_params} parameters each", file=sys.stderr)
     return 0
 
@@ -170,6 +171,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv.add_argument("dst")
     conv.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
     conv.add_argument("--float16", action="store_true", help="store parameters as float16 (half the size)")
+    conv.add_argument("--compress", action="store_true",
+                      help="compress the parameters losslessly (LZMA of parameter-major byte planes: a quarter to a "
+                           "third smaller, about 80 s per 50 MB to write, 2 s to read)")
     add_read_options(conv)
     conv.set_defaults(func=cmd_convert)
 
