@@ -20,6 +20,16 @@ same yardsticks, every one in units of the per-parameter standard deviation:
 - ``residual``: the RMS of what that slope leaves, ``(p_hat - mean) - slope * (p - mean)``, in std units;
 - ``pca_share``: the share of the error's energy inside the top principal directions.
 
+And one yardstick in action space, which the parameter ones can mislead about (a 1000-step episode amplifies
+what an elite does, not how far its weights moved):
+
+- ``action_rel_error``: ``||a_hat - a|| / ||a||`` of the rebuilt against the original policies' mean actions,
+  over 32 states per elite drawn from its own observation normaliser (the VAE's ``train/action_rel_error``
+  measures the same thing on fresh draws); ``action_rel_error_median`` is the median of the per-elite ratios.
+
+Rows computed before a yardstick existed get it filled in on the next run, without rollouts (every perturbation
+is seeded, and a VAE's reconstruction is deterministic).
+
 Written: ``report.json`` (one row per perturbation or model: the yardsticks and the reconstruct metrics) and
 ``tolerance.png`` (coverage ratio and QD ratio against ``rms_error``, the noise floor as a band). Rollouts of the
 archive's own policies are cached (``--rollout-cache``), so a second run only pays for new rows::
@@ -86,6 +96,7 @@ class Perturbed:
             raise ValueError(f"unknown perturbation {kind!r}; choose from {sorted(DEFAULT_SCALES)}")
         self.kind, self.scale, self.g, self.seed = kind, float(scale), geometry, int(seed)
         self.rebuilt: list[np.ndarray] = []
+        self.normalisers: list[tuple[np.ndarray, np.ndarray]] = []
 
     def perturb(self, params: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         g, s = self.g, self.scale
@@ -104,7 +115,9 @@ class Perturbed:
         params = elites["params"].cpu().numpy()
         out = self.perturb(params, rng).astype(np.float32)
         self.rebuilt.append(out)
-        return torch.from_numpy(out), elites["obs_mean"].float().cpu(), elites["obs_var"].float().cpu()
+        obs_mean, obs_var = elites["obs_mean"].float().cpu(), elites["obs_var"].float().cpu()
+        self.normalisers.append((obs_mean.numpy(), obs_var.numpy()))
+        return torch.from_numpy(out), obs_mean, obs_var
 
 
 class Recorded:
@@ -113,11 +126,42 @@ class Recorded:
     def __init__(self, source: Any) -> None:
         self.source = source
         self.rebuilt: list[np.ndarray] = []
+        self.normalisers: list[tuple[np.ndarray, np.ndarray]] = []
 
     def make_policies(self, elites: Mapping[str, Any], seed: int = 0) -> tuple[torch.Tensor, ...]:
         out = self.source.make_policies(elites, seed)
         self.rebuilt.append(out[0].detach().cpu().float().numpy())
+        self.normalisers.append((out[1].detach().cpu().float().numpy(), out[2].detach().cpu().float().numpy()))
         return out
+
+
+@torch.no_grad()
+def action_errors(archive: Any, source: Perturbed | Recorded, num_states: int = 32, seed: int = 0) -> dict[str, float]:
+    """``action_rel_error`` and ``action_rel_error_median`` of what ``source`` rebuilt (module docstring)."""
+    from lightning_pdiff.models.vae.loss import policy_actions, sample_states
+
+    spec = archive.spec
+    rebuilt = torch.from_numpy(np.concatenate(source.rebuilt)).float()
+    mean_hat = torch.from_numpy(np.concatenate([m for m, _ in source.normalisers])).float()
+    var_hat = torch.from_numpy(np.concatenate([v for _, v in source.normalisers])).float()
+    params = torch.as_tensor(np.asarray(archive.params), dtype=torch.float32)
+    obs_mean = torch.as_tensor(np.asarray(archive.obs_mean), dtype=torch.float32)
+    obs_var = torch.as_tensor(np.asarray(archive.obs_var), dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+    states = sample_states(obs_mean, obs_var, num_states, gen)
+    a = policy_actions(spec, params, obs_mean, obs_var, states)
+    a_hat = policy_actions(spec, rebuilt, mean_hat, var_hat, states)
+    err = (a_hat - a).square().flatten(1).sum(1)
+    norm = a.square().flatten(1).sum(1).clamp_min(1e-12)
+    return {"action_rel_error": float((err.sum() / norm.sum()).sqrt()),
+            "action_rel_error_median": float((err / norm).sqrt().median())}
+
+
+def _policies_only(source: Perturbed | Recorded, archive: Any, seed: int) -> None:
+    """Have ``source`` rebuild the whole archive as ``reconstruction_report`` does (same batches), no rollouts."""
+    from lightning_pdiff.evaluation.fidelity import source_policies
+
+    source_policies(source, archive, seed)
 
 
 def run_row(name: str, source: Any, archive: Any, geometry: ArchiveGeometry, settings: Any, seed: int,
@@ -129,6 +173,7 @@ def run_row(name: str, source: Any, archive: Any, geometry: ArchiveGeometry, set
                                       cache=cache)
     row = {"name": name, **{m: report[m] for m in METRICS}, "seconds": round(time.perf_counter() - t0, 1)}
     row.update(geometry.yardsticks(archive.params, np.concatenate(source.rebuilt)))
+    row.update(action_errors(archive, source))
     return row
 
 
@@ -143,6 +188,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     p.add_argument("--checkpoint", nargs="*", default=[], help="VAE or LDM checkpoints to put on the same axes")
     p.add_argument("--rollout-cache", default=None, help="folder (default: the rollout cache's own default)")
     p.add_argument("--out", required=True)
+    p.add_argument("--fill-only", action="store_true",
+                   help="only fill in yardsticks missing from the rows already in report.json (no rollouts)")
     ns = p.parse_args(argv)
 
     from lightning_pdiff.archive import load_archive
@@ -165,8 +212,21 @@ def main(argv: Sequence[str] | None = None) -> Path:
     scales = sorted({(s, kind) for kind in ns.kinds for s in (ns.scales or DEFAULT_SCALES[kind])})
     for s, kind in scales:
         jobs.append((f"{kind} {s:g}", lambda kind=kind, s=s: Perturbed(kind, s, geometry, ns.seed)))
+    def write_report() -> None:
+        report = {"archive": str(ns.archive), "elites": len(archive), "episode_length": archive.env.episode_length,
+                  "episodes": ns.episodes, "seed": ns.seed, "pca_components": ns.pca_components, "rows": rows}
+        report_path.write_text(json.dumps(report, indent=1))
+
+    makers = dict(jobs)
+    for row in rows:  # yardsticks added since a row was computed
+        if "action_rel_error" not in row and row["name"] in makers:
+            source = makers[row["name"]]()
+            _policies_only(source, archive, ns.seed)
+            row.update(action_errors(archive, source))
+            print(f"{row['name']:40s} action_rel_error {row['action_rel_error']:.4f} (filled in)", flush=True)
+            write_report()
     for name, make in jobs:
-        if name in have:
+        if name in have or ns.fill_only:
             continue
         row = run_row(name, make(), archive, geometry, settings, ns.seed, cache)
         rows.append(row)
@@ -174,9 +234,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
               f"pca_share {row['pca_share']:.2f} | coverage_ratio {row['coverage_ratio']:.3f} qd_ratio "
               f"{row['qd_ratio']:.3f} reward_ratio {row['reward_ratio']:.3f} cell_hit_rate {row['cell_hit_rate']:.3f} "
               f"| noise floor {row['noise_floor_coverage_ratio']:.3f} ({row['seconds']} s)", flush=True)
-        report = {"archive": str(ns.archive), "elites": len(archive), "episode_length": archive.env.episode_length,
-                  "episodes": ns.episodes, "seed": ns.seed, "pca_components": ns.pca_components, "rows": rows}
-        report_path.write_text(json.dumps(report, indent=1))
+        write_report()
     _plot(rows, archive, out / "tolerance.png")
     print(report_path)
     return report_path

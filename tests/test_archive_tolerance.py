@@ -52,3 +52,17 @@ def test_isotropic_noise_has_its_size_and_keeps_the_slope(tol, params):
 def test_principal_direction_noise_stays_inside_them_at_the_same_size(tol, params):
     y = _rebuilt(tol, params, "pca", 0.1)
     assert y["rms_error"] == pytest.approx(0.1, rel=1e-3) and y["pca_share"] > 0.999
+
+
+def test_action_error_is_zero_for_the_originals_and_grows_with_the_noise(tol):
+    from lightning_pdiff.archive.spec import PolicySpec
+    from lightning_pdiff.testing.fixtures import make_archive
+
+    archive = make_archive(n=24, spec=PolicySpec(obs_dim=5, action_dim=2, hidden_sizes=(8, 8)), seed=0)
+    g = tol.ArchiveGeometry(archive.params, 4)
+    errors = []
+    for scale in (0.0, 0.03, 0.3):
+        src = tol.Perturbed("iso", scale, g, seed=0)
+        tol._policies_only(src, archive, seed=0)
+        errors.append(tol.action_errors(archive, src)["action_rel_error"])
+    assert errors[0] == 0.0 and 0 < errors[1] < errors[2]

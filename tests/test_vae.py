@@ -276,6 +276,32 @@ def test_checkpoint_restores_identical_decoder_and_statistics(trained, tmp_path)
     assert torch.equal(restored.vae.normalizer.param_mean, module.vae.normalizer.param_mean)
 
 
+def test_init_weights_starts_from_a_trained_vae_with_a_fresh_optimiser(trained, tmp_path):
+    from lightning_pdiff.models.checkpoints import CheckpointError
+    from lightning_pdiff.models.loading import load_model
+
+    module, dm, trainer, _, _ = trained
+    ckpt = tmp_path / "start.ckpt"
+    trainer.save_checkpoint(ckpt)
+    tuned = VAEModule.from_spec(TINY, normalize=True, functional_weight=10.0, init_weights=str(ckpt), **TINY_KW)
+    for (name, a), b in zip(module.state_dict().items(), tuned.state_dict().values()):
+        assert torch.equal(a, b), name  # weights and normalisation statistics
+    # It trains (the statistics are kept, not refitted), and its checkpoints load without the starting file.
+    t = quiet_trainer(max_steps=3, limit_val_batches=1, num_sanity_val_steps=0)
+    t.fit(tuned, dm)
+    assert t.global_step == 3  # the optimiser and the step count start afresh
+    assert torch.equal(tuned.vae.normalizer.param_mean, module.vae.normalizer.param_mean)
+    out = tmp_path / "tuned.ckpt"
+    t.save_checkpoint(out)
+    ckpt.unlink()
+    assert load_model(out).model.hparams.functional_weight == 10.0
+
+    other = dict(TINY_KW, ghn_hidden=TINY_KW.get("ghn_hidden", 8) * 2)
+    trainer.save_checkpoint(ckpt)
+    with pytest.raises(CheckpointError, match=r"start\.ckpt: init_weights does not fit"):
+        VAEModule.from_spec(TINY, normalize=True, init_weights=str(ckpt), **other)
+
+
 def test_without_archive_normalisation_parameters_stay_in_archive_units(trained):
     _, dm, *_ = trained
     module = VAEModule.from_spec(TINY, normalize=False, **TINY_KW)

@@ -11,7 +11,14 @@ import torch
 
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.data.datamodules import ArchiveDataModule, record_archive
-from lightning_pdiff.models.checkpoints import check_checkpoint_finite, restoring_from
+from lightning_pdiff.models.checkpoints import (
+    CheckpointError,
+    check_checkpoint_finite,
+    check_finite,
+    read_checkpoint,
+    restoring_from,
+    state_mismatch,
+)
 from lightning_pdiff.models.compression import count_parameters
 from lightning_pdiff.models.hparams import checkpoint_arguments
 from lightning_pdiff.models.optim import LRSchedule, scheduled
@@ -80,6 +87,10 @@ class VAEModule(L.LightningModule):
             :mod:`lightning_pdiff.models.optim`), or ``"constant"`` (paper).
         lr_warmup_steps: Linear warm-up steps of the cosine schedule.
         lr_final_fraction: Share of ``lr`` left at the end of the cosine schedule.
+        init_weights: A VAE checkpoint (from ``pdiff fit``) of the same architecture to start from: its weights and
+            normalisation statistics are loaded, while the optimiser, the schedule and the epoch count start
+            afresh. For fine-tuning a trained VAE with another loss (e.g. ``functional_weight``); resuming an
+            interrupted run is ``--ckpt_path`` instead. Checkpoints of the fine-tuned model do not need the file.
     """
 
     def __init__(
@@ -106,6 +117,7 @@ class VAEModule(L.LightningModule):
         lr_schedule: LRSchedule = "cosine",
         lr_warmup_steps: int = 0,
         lr_final_fraction: float = 0.01,
+        init_weights: str | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -125,13 +137,27 @@ class VAEModule(L.LightningModule):
         )
         self.loss_fn = VAELoss(self._spec, kl_coef, functional_weight, functional_states)
         self.lr = lr
+        if init_weights is not None:
+            self._start_from(init_weights)
+
+    def _start_from(self, path: str) -> None:
+        """Load the weights of the VAE checkpoint ``path`` (``init_weights``); every problem names the file."""
+        ckpt = read_checkpoint(path, what="VAE checkpoint")
+        state = ckpt["state_dict"]
+        mismatch = state_mismatch(self.state_dict(), state)
+        if mismatch:
+            raise CheckpointError(f"{path}: init_weights does not fit this model's architecture: {mismatch}")
+        check_finite(path, state)
+        self.load_state_dict(state)
 
     @classmethod
     def checkpoint_arguments(cls, hparams: Mapping[str, Any]) -> dict[str, Any]:
         """The constructor arguments a checkpoint's hyperparameters describe: its entries that are arguments
         (without e.g. LightningCLI's private ``_instantiator``), and for an argument of :data:`PAPER_SETTINGS` that
         the checkpoint predates, the value it was trained with rather than today's default."""
-        return checkpoint_arguments(cls, hparams, PAPER_SETTINGS)
+        args = checkpoint_arguments(cls, hparams, PAPER_SETTINGS)
+        args.pop("init_weights", None)  # the checkpoint holds the weights; the starting file may be gone
+        return args
 
     @classmethod
     def from_spec(cls, spec: PolicySpec, **kwargs: Any) -> VAEModule:
