@@ -174,6 +174,9 @@ def run_row(name: str, source: Any, archive: Any, geometry: ArchiveGeometry, set
     row = {"name": name, **{m: report[m] for m in METRICS}, "seconds": round(time.perf_counter() - t0, 1)}
     row.update(geometry.yardsticks(archive.params, np.concatenate(source.rebuilt)))
     row.update(action_errors(archive, source))
+    stored = getattr(source.source, "stored_numbers", None) if isinstance(source, Recorded) else None
+    if stored is not None:
+        row["compression_ratio"] = len(archive) * archive.spec.num_params / stored(len(archive))
     return row
 
 
@@ -186,6 +189,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
     p.add_argument("--scales", type=float, nargs="+", help="the same scales for every kind (default: per kind)")
     p.add_argument("--pca-components", type=int, default=64)
     p.add_argument("--checkpoint", nargs="*", default=[], help="VAE or LDM checkpoints to put on the same axes")
+    p.add_argument("--pca-codes", type=int, nargs="*", default=[], metavar="K",
+                   help="rows of PCA-K reconstructions (the linear compression frontier: each elite kept as K "
+                        "numbers, the basis stored once), with their compression ratio")
     p.add_argument("--rollout-cache", default=None, help="folder (default: the rollout cache's own default)")
     p.add_argument("--out", required=True)
     p.add_argument("--fill-only", action="store_true",
@@ -209,6 +215,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
     # Models first, then the perturbations from the smallest scale up: a run cut short keeps the rows that matter.
     jobs: list[tuple[str, Any]] = [(f"model {c}", lambda c=c: Recorded(_model_source(c))) for c in ns.checkpoint]
+    for k in sorted(ns.pca_codes):
+        jobs.append((f"pca-code {k}", lambda k=k: Recorded(_pca_source(archive, k))))
     scales = sorted({(s, kind) for kind in ns.kinds for s in (ns.scales or DEFAULT_SCALES[kind])})
     for s, kind in scales:
         jobs.append((f"{kind} {s:g}", lambda kind=kind, s=s: Perturbed(kind, s, geometry, ns.seed)))
@@ -240,6 +248,13 @@ def main(argv: Sequence[str] | None = None) -> Path:
     return report_path
 
 
+def _pca_source(archive: Any, components: int) -> Any:
+    """``pdiff evaluate baseline``'s PCA-k reconstruction (each elite's normaliser encoded too)."""
+    from lightning_pdiff.evaluation.baselines import PCABaseline
+
+    return PCABaseline(archive, components)
+
+
 def _model_source(checkpoint: str) -> Any:
     """The policy source ``pdiff evaluate reconstruct`` uses for a checkpoint (an LDM samples with its defaults)."""
     from lightning_pdiff.models.loading import load_model
@@ -253,27 +268,39 @@ def _plot(rows: list[dict[str, Any]], archive: Any, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    floor = np.mean([r["noise_floor_coverage_ratio"] for r in rows])
-    for ax, metric in zip(axes, ("coverage_ratio", "qd_ratio")):
+    # Top: against the parameter error; bottom: against the action error (rows that have it).
+    fig, grid = plt.subplots(2, 2, figsize=(11, 8))
+    floors = {"coverage_ratio": np.mean([r["noise_floor_coverage_ratio"] for r in rows]),
+              "qd_ratio": np.mean([r["noise_floor_qd_ratio"] for r in rows])}
+    axes_of = [(ax, metric, x, label) for (x, label), line in zip(
+        (("rms_error", "RMS parameter error (per-parameter std units)"),
+         ("action_rel_error", "relative action error ||a_hat - a|| / ||a||")), grid)
+        for ax, metric in zip(line, ("coverage_ratio", "qd_ratio"))]
+    for ax, metric, x, xlabel in axes_of:
+        have = [r for r in rows if x in r]
         for kind, marker in (("iso", "o-"), ("shrink", "s-"), ("pca", "^-")):
-            pts = sorted((r["rms_error"], r[metric]) for r in rows if r["name"].startswith(kind + " "))
+            pts = sorted((r[x], r[metric]) for r in have if r["name"].startswith(kind + " "))
             if pts:
                 ax.plot(*zip(*pts), marker, label=kind)
-        for r in rows:
+        codes = sorted((int(r["name"].split()[1]), r[x], r[metric]) for r in have if r["name"].startswith("pca-code "))
+        if codes:
+            ax.plot([c[1] for c in codes], [c[2] for c in codes], "D--", color="purple", label="PCA-k codes")
+            for k, xv, yv in codes:
+                ax.annotate(f"k={k}", (xv, yv), fontsize=7, xytext=(4, -10), textcoords="offset points")
+        for r in have:
             if r["name"].startswith("model "):
-                ax.plot(r["rms_error"], r[metric], "k*", markersize=12)
-                ax.annotate(Path(r["name"][6:]).parent.parent.name or r["name"][6:], (r["rms_error"], r[metric]),
-                            fontsize=8, xytext=(4, 4), textcoords="offset points")
-        ax.axhline(floor if metric == "coverage_ratio" else np.mean([r["noise_floor_qd_ratio"] for r in rows]),
-                   color="grey", ls=":", label="noise floor")
+                ax.plot(r[x], r[metric], "k*", markersize=12)
+                ckpt = Path(r["name"][6:])
+                ax.annotate(f"{ckpt.parent.parent.name}/{ckpt.stem}", (r[x], r[metric]),
+                            fontsize=7, xytext=(4, 4), textcoords="offset points")
+        ax.axhline(floors[metric], color="grey", ls=":", label="noise floor")
         ax.axhline(0.9, color="red", ls="--", lw=0.8, label="0.9")
         ax.set_xscale("log")
         ticks = [0.01, 0.03, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
         lo, hi = ax.get_xlim()
         ax.set_xticks([t for t in ticks if lo <= t <= hi], [f"{t:g}" for t in ticks if lo <= t <= hi])
         ax.minorticks_off()
-        ax.set_xlabel("RMS parameter error (per-parameter std units)")
+        ax.set_xlabel(xlabel)
         ax.set_ylabel(metric.replace("_", " "))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

@@ -66,3 +66,13 @@ def test_action_error_is_zero_for_the_originals_and_grows_with_the_noise(tol):
         tol._policies_only(src, archive, seed=0)
         errors.append(tol.action_errors(archive, src)["action_rel_error"])
     assert errors[0] == 0.0 and 0 < errors[1] < errors[2]
+
+
+def test_monitor_tracking_ranks_like_the_whole_archive():
+    spec = importlib.util.spec_from_file_location("monitor_tracking", ROOT / "benchmarks" / "monitor_tracking.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    whole = [0.60, 0.66, 0.70, 0.77]
+    assert mod.spearman([0.21, 0.20, 0.195, 0.19], whole) == pytest.approx(-1.0)  # an error that falls: -1
+    assert mod.spearman([0.9, 1.0, 0.95, 1.0], whole) == pytest.approx(3 / 22.5**0.5)  # a tie: ranks 0, 2.5, 1, 2.5
+    assert np.isnan(mod.spearman([1.0, 1.0, 1.0, 1.0], whole)) and np.isnan(mod.spearman([1, 2], [1, 2]))
