@@ -76,3 +76,21 @@ def test_monitor_tracking_ranks_like_the_whole_archive():
     assert mod.spearman([0.21, 0.20, 0.195, 0.19], whole) == pytest.approx(-1.0)  # an error that falls: -1
     assert mod.spearman([0.9, 1.0, 0.95, 1.0], whole) == pytest.approx(3 / 22.5**0.5)  # a tie: ranks 0, 2.5, 1, 2.5
     assert np.isnan(mod.spearman([1.0, 1.0, 1.0, 1.0], whole)) and np.isnan(mod.spearman([1, 2], [1, 2]))
+
+
+def test_spectrum_tells_independent_noise_from_shared_structure():
+    spec = importlib.util.spec_from_file_location("archive_spectrum", ROOT / "benchmarks" / "archive_spectrum.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    n, p = 200, 3000
+    shared = rng.standard_normal((n, 4)) @ rng.standard_normal((4, p))
+    noisy = shared + 0.3 * rng.standard_normal((n, p))
+    ev, vec, z = mod.spectrum(noisy)
+    measured, noise = mod.tail_ratios(ev, vec, z, k0=8)
+    assert measured == pytest.approx(noise, rel=0.15)  # the tail past the shared part is noise
+    # A tail with structure of its own (40 more shared directions, decaying) spreads far wider than noise.
+    decaying = rng.standard_normal((n, 40)) * np.geomspace(1, 0.01, 40) @ rng.standard_normal((40, p))
+    ev2, vec2, z2 = mod.spectrum(shared + decaying + 1e-3 * rng.standard_normal((n, p)))
+    measured2, noise2 = mod.tail_ratios(ev2, vec2, z2, k0=8)
+    assert measured2 > 20 * noise2
