@@ -74,52 +74,57 @@ def scalars_by_epoch(run: Path, tags: Sequence[str]) -> dict[str, dict[int, floa
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--report", required=True, help="archive_tolerance.py's report.json")
-    p.add_argument("--run", required=True, help="the run's folder (trainer.default_root_dir)")
+    p.add_argument("--run", nargs="+", required=True, help="run folders (trainer.default_root_dir)")
     p.add_argument("--plot", help="write a figure of each metric against the whole-archive coverage ratio")
     ns = p.parse_args(argv)
 
-    run = Path(ns.run)
-    rows = [r for r in json.loads(Path(ns.report).read_text())["rows"]
-            if r["name"].startswith("model ") and Path(r["name"][6:]).parent.parent == run]
-    points = sorted((int(m.group(1)), r) for r in rows if (m := _EPOCH.search(Path(r["name"]).name)))
+    report_rows = json.loads(Path(ns.report).read_text())["rows"]
+    points: list[tuple[str, int, dict[str, Any]]] = []  # (run, epoch, row)
+    logged: dict[str, dict[str, dict[int, float]]] = {}
+    for run in map(Path, ns.run):
+        for r in report_rows:
+            m = _EPOCH.search(Path(r["name"]).name)
+            if r["name"].startswith("model ") and Path(r["name"][6:]).parent.parent == run and m:
+                points.append((str(run), int(m.group(1)), r))
+        logged[str(run)] = scalars_by_epoch(run, METRICS)
+    points.sort(key=lambda t: (ns.run.index(t[0]), t[1]))
     if len(points) < 3:
-        raise SystemExit(f"{ns.report}: {len(points)} checkpoint rows of {run} (need 3 or more)")
-    logged = scalars_by_epoch(run, METRICS)
-    epochs = [e for e, _ in points]
-    whole = [r["coverage_ratio"] for _, r in points]
-    print(f"{len(points)} checkpoints of {run}: epochs {epochs}")
+        raise SystemExit(f"{ns.report}: {len(points)} checkpoint rows of {', '.join(ns.run)} (need 3 or more)")
+    labels = [f"{Path(run).name}@{epoch + 1}" for run, epoch, _ in points]
+    whole = [r["coverage_ratio"] for _, _, r in points]
+    print(f"{len(points)} checkpoints: {', '.join(labels)}")
     print(f"{'whole-archive coverage ratio':32s} " + " ".join(f"{v:7.3f}" for v in whole))
-    result: dict[str, Any] = {"epochs": epochs, "whole_archive_coverage_ratio": whole, "metrics": {}}
+    result: dict[str, Any] = {"checkpoints": labels, "whole_archive_coverage_ratio": whole, "metrics": {}}
     for tag in METRICS:
-        vals = [logged[tag].get(e, float("nan")) for e in epochs]
+        vals = [logged[run][tag].get(epoch, float("nan")) for run, epoch, _ in points]
         ok = [i for i, v in enumerate(vals) if np.isfinite(v)]
         rho = spearman([vals[i] for i in ok], [whole[i] for i in ok])
         result["metrics"][tag] = {"values": vals, "spearman": rho}
         print(f"{tag:32s} " + " ".join(f"{v:7.3f}" for v in vals) + f"   spearman {rho:+.2f}")
     if ns.plot:
-        _plot(result, run, Path(ns.plot))
+        _plot(result, Path(ns.plot))
     return result
 
 
-def _plot(result: dict[str, Any], run: Path, path: Path) -> None:
+def _plot(result: dict[str, Any], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shown = ("val/action_rel_error", "rollout/coverage_ratio", "rollout/cell_hit_rate")
+    shown = ("val/action_rel_error", "val/recon", "rollout/coverage_ratio")
     fig, axes = plt.subplots(1, len(shown), figsize=(4 * len(shown), 3.6))
     whole = result["whole_archive_coverage_ratio"]
     for ax, tag in zip(axes, shown):
         m = result["metrics"][tag]
-        ax.plot(m["values"], whole, "o-")
-        for e, x, y in zip(result["epochs"], m["values"], whole):
-            ax.annotate(str(e + 1), (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.plot(m["values"], whole, "o")
+        for name, x, y in zip(result["checkpoints"], m["values"], whole):
+            ax.annotate(name, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel(f"{tag} (logged)")
         ax.set_ylabel("whole-archive coverage ratio")
         ax.set_title(f"Spearman {m['spearman']:+.2f}", fontsize=9)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{run}: checkpoints (epoch labels) scored on every elite", fontsize=9)
+    fig.suptitle("checkpoints (run@epoch) scored on every elite, against what their runs logged", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

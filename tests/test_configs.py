@@ -67,7 +67,8 @@ def test_the_shipped_tree_is_complete():
     names = {p.relative_to(CONF).as_posix() for p in MODEL_CONFIGS}
     assert names == {f"{e}/{k}.yaml" for e in ENVS for k in ("vae", "ldm", "ldm_text")} | {
         "quickstart/vae.yaml", "quickstart/ldm.yaml",
-        "walker2d_1000/vae.yaml", "walker2d_1000/ldm.yaml", "walker2d_1000/ldm_text.yaml",  # the 1000-step archive
+        "walker2d_1000/vae.yaml", "walker2d_1000/vae_action.yaml", "walker2d_1000/vae_action100.yaml",  # 3 stages
+        "walker2d_1000/ldm.yaml", "walker2d_1000/ldm_text.yaml",
     } | {f"paper/{e}/{k}.yaml" for e in ENVS for k in ("vae", "ldm")}  # the paper's settings and networks
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
 
@@ -119,10 +120,12 @@ def test_config_parses_without_instantiating(config: Path, preset: Path | None, 
     if preset is not None:
         for key, value in yaml.safe_load(preset.read_text())["trainer"].items():
             assert cfg["trainer"][key] == value, f"{preset.name} did not set trainer.{key}"
-    # Its own run folder, and the best checkpoint by a rollout metric, named with its value.
+    # Its own run folder, and the best checkpoint by a rollout metric (or the whole archive's action error, which
+    # the VAEs log every epoch), named with its value.
     assert cfg["trainer"]["default_root_dir"].startswith("runs/")
     monitor = cfg["checkpoint"]["monitor"]
-    assert monitor.startswith("rollout/") and "{" + monitor in cfg["checkpoint"]["filename"]
+    assert monitor.startswith("rollout/") or (monitor == "val/action_rel_error" and "vae" in config.stem)
+    assert "{" + monitor in cfg["checkpoint"]["filename"]
     assert cfg["last_checkpoint"]["monitor"] is None and cfg["last_checkpoint"]["save_last"]
     if "ldm" in config.stem:
         vae = cfg["model"]["init_args"]["vae_checkpoint"]
@@ -131,11 +134,18 @@ def test_config_parses_without_instantiating(config: Path, preset: Path | None, 
 
 def test_walker2d_1000_keeps_the_paths_its_runs_use(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    for kind in ("vae", "ldm", "ldm_text"):
+    for kind in ("vae", "vae_action", "vae_action100", "ldm", "ldm_text"):
         cfg = printed("--config", str(CONF / "walker2d_1000" / f"{kind}.yaml"))
         assert cfg["trainer"]["default_root_dir"] == f"runs/walker2d_1000/{kind}"  # -> .../checkpoints/last.ckpt
-        if kind != "vae":
-            assert cfg["model"]["init_args"]["vae_checkpoint"] == "runs/walker2d_1000/vae/checkpoints/last.ckpt"
+        args = cfg["model"]["init_args"]
+        previous = {"vae_action": "vae", "vae_action100": "vae_action"}
+        if kind in previous:  # stages 2 and 3 start from the stage before, with the action loss
+            assert args["init_weights"] == f"runs/walker2d_1000/{previous[kind]}/checkpoints/last.ckpt"
+            assert args["functional_weight"] > 0 and args["latent_shape"] == [16, 4, 4]
+        elif kind.startswith("ldm"):  # the LDMs encode with stage 3's VAE
+            assert args["vae_checkpoint"] == "runs/walker2d_1000/vae_action100/checkpoints/last.ckpt"
+        if kind.startswith("vae"):
+            assert cfg["checkpoint"]["monitor"] == "val/action_rel_error" and cfg["checkpoint"]["mode"] == "min"
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ seed_everything: 0
 model:
   class_path: lightning_pdiff.models.ldm.LatentDiffusionModule
   init_args:
-    vae_checkpoint: runs/walker2d_1000/vae/checkpoints/last.ckpt
+    vae_checkpoint: runs/walker2d_1000/vae_action100/checkpoints/last.ckpt
     conditioning: measures
 data:
   class_path: lightning_pdiff.data.LatentDataModule

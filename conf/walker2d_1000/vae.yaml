@@ -1,13 +1,20 @@
-# walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites), the measured VAE recipe of
-# conf/walker2d/vae.yaml with fewer epochs: 1,235 elites give 39 steps per epoch, so 300 epochs are 11,700 optimiser
-# steps, about the 12,000 of the 366-elite recipe; rollouts every 25 epochs.
-#   pdiff fit --config conf/walker2d_1000/vae.yaml
+# walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites), stage 1 of the measured
+# VAE recipe: the parameter loss, a 16x4x4 latent (256 numbers per policy; 4x4x4 reached coverage ratio 0.695,
+# this 0.715), 300 epochs (39 steps each: 11,700 optimiser steps), rollouts every 25 epochs. Stage 2,
+# conf/walker2d_1000/vae_action.yaml, fine-tunes it with the action loss (coverage ratio 0.755 -> 0.854 at 2 episodes).
+#   pdiff fit --config conf/walker2d_1000/vae.yaml          # 33 min on one core
+#   pdiff fit --config conf/walker2d_1000/vae_action.yaml   # then this, 12 min
+# The checkpoint kept as "best" is the one with the lowest val/action_rel_error: over 9 checkpoints of two runs it
+# ranked them as the whole archive's coverage ratio does (Spearman -0.93; the CVT-50 subset's coverage ratio +0.73,
+# the parameter loss -0.72; benchmarks/monitor_tracking.py). With val_fraction 0 it is every elite, rollout-free.
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
 seed_everything: 0
 model:
   class_path: lightning_pdiff.models.vae.VAEModule
+  init_args:
+    latent_shape: [16, 4, 4]
 data:
   class_path: lightning_pdiff.data.PolicyDataModule
   init_args:
@@ -19,7 +26,7 @@ trainer:
   default_root_dir: runs/walker2d_1000/vae
 rollout:
   every_n_epochs: 25
-checkpoint:                  # the best epoch by reward ratio (the LDMs: by mean error in measure)
-  monitor: rollout/reward_ratio
-  mode: max
-  filename: "epoch{epoch:04d}-reward_ratio{rollout/reward_ratio:.3f}"
+checkpoint:                  # the best epoch by the whole archive's action error (see above)
+  monitor: val/action_rel_error
+  mode: min
+  filename: "epoch{epoch:04d}-action_err{val/action_rel_error:.4f}"

@@ -1,0 +1,36 @@
+# walker2d, 1000-step archive: stage 3 of the measured VAE recipe. It starts from stage 2's weights
+# (conf/walker2d_1000/vae_action.yaml) and weighs the action loss 10x more (functional_weight 100): a fresh Adam at
+# 3e-4 on a cosine over 100 epochs. Measured at its epoch-50 checkpoint (2 episodes, seed 0,
+# reports/tolerance/walker2d_1000; noise floor 1.014): coverage ratio 0.854 -> 0.930, QD ratio 0.872 -> 0.927,
+# reward ratio 1.062 -> 1.011, whole-archive action error 0.146 -> 0.131, while the parameter loss grows
+# (0.364 -> 0.42): the decoder trades weight accuracy for behaviour. The run was stopped there, so epochs 51-100 of
+# this schedule are not measured; the checkpoint kept as best is the one with the lowest val/action_rel_error.
+#   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, 33 min on one core
+#   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 12 min
+#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 12 min (6 min to the measured epoch 50)
+# Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
+# callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
+# <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
+seed_everything: 0
+model:
+  class_path: lightning_pdiff.models.vae.VAEModule
+  init_args:
+    latent_shape: [16, 4, 4]
+    init_weights: runs/walker2d_1000/vae_action/checkpoints/last.ckpt
+    functional_weight: 100.0
+    lr: 3.0e-04
+data:
+  class_path: lightning_pdiff.data.PolicyDataModule
+  init_args:
+    archive_path: data/walker2d_cma_50x50_t1000.safetensors
+    val_fraction: 0.0
+trainer:
+  max_epochs: 100
+  gradient_clip_val: 1.0
+  default_root_dir: runs/walker2d_1000/vae_action100
+rollout:
+  every_n_epochs: 25
+checkpoint:
+  monitor: val/action_rel_error
+  mode: min
+  filename: "epoch{epoch:04d}-action_err{val/action_rel_error:.4f}"
