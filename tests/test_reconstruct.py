@@ -317,6 +317,25 @@ def test_text_reconstruct_reports_label_accuracy_beside_the_archives_own(tiny_mo
     assert "label_accuracy" in capsys.readouterr().out
 
 
+def test_a_vae_reports_label_accuracy_too_the_ceiling_of_its_text_model(tiny_models, tmp_path):
+    archive = tiny_models["archive"]
+    labels = tmp_path / "labels.json"
+    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    out = tmp_path / "vae"
+    assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["vae"]), "--out", str(out),
+                "--labels", str(labels), "--label-episodes", "2", "--no-tensorboard", "--quiet",
+                *EVAL_ROLLOUT_ARGS) == 0
+    report = _report(out)
+    assert report["model"] == "vae" and report["label_episodes"] == 2
+    assert sum(v["count"] for v in report["label_accuracy_per_label"].values()) == 30
+    assert 0.0 <= report["label_accuracy"] <= 1.0 and 0.0 <= report["noise_floor_label_accuracy"] <= 1.0
+    # Without --labels a VAE's report has no label accuracy.
+    plain = tmp_path / "plain"
+    assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["vae"]), "--out", str(plain),
+                "--no-tensorboard", "--quiet", *EVAL_ROLLOUT_ARGS) == 0
+    assert "label_accuracy" not in _report(plain)
+
+
 def test_label_accuracy_refuses_labels_it_cannot_score_before_any_rollout(tiny_models, tmp_path, capsys):
     hand = tmp_path / "hand.json"
     hand.write_text(json.dumps({str(i): "dance the tango" for i in range(30)}))

@@ -71,10 +71,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--checkpoint", required=True, type=Path, help="a VAE or LDM checkpoint from pdiff fit")
     p.add_argument("--archive", help="archive to reconstruct (default: the one the model was trained on)")
-    p.add_argument("--labels", type=Path, help="labels JSON {elite index: label} for a text model")
+    p.add_argument("--labels", type=Path,
+                   help="labels JSON {elite index: label}: a text model's conditions; for any model, the labels "
+                   "its label accuracy is scored against (a VAE's is the ceiling its text LDM can reach)")
     p.add_argument("--label-episodes", type=int, default=4,
-                   help="text models: episodes per policy for the label accuracy (each generated policy's behaviour "
-                   "labelled with the thresholds `pdiff archive label` wrote beside --labels); 0 skips it")
+                   help="with --labels: episodes per policy for the label accuracy (each generated policy's "
+                   "behaviour labelled with the thresholds `pdiff archive label` wrote beside --labels); 0 skips it")
     add_text_encoder_option(p)
     add_sampling_options(p)
     _add_rollout_options(p)
@@ -227,7 +229,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         archive.labels = load_labels_json(args.labels, len(archive))
     check_conditions(loaded, archive, archive_path)
     thresholds = None
-    if loaded.conditioning == "text" and args.label_episodes > 0 and args.labels is not None:
+    if args.label_episodes > 0 and args.labels is not None:
         from lightning_pdiff.evaluation.label_accuracy import check_scorable
         from lightning_pdiff.qd.labels import read_thresholds, thresholds_path
 
