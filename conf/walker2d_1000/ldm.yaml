@@ -1,7 +1,10 @@
 # walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites): the measured LDM recipe of
 # conf/walker2d/ldm.yaml (Fourier measure features, condition embedding, clean-latent prediction, cosine decay,
-# DPM-Solver++ in 5 steps) on the VAE of conf/walker2d_1000/vae.yaml. 300 epochs of 39 steps are 11,700 optimiser
-# steps, about the 12,000 of the 366-elite recipe; rollouts every 100 epochs.
+# DPM-Solver++ in 5 steps) on stage 3's VAE (conf/walker2d_1000/vae_action100.yaml). 1000 epochs of 39 steps
+# (39,000 optimiser steps, the paper's epoch count; 44 min on one core), rollouts every 100 epochs. Measured (10
+# episodes, seed 0, noise floor 1.002): coverage ratio 0.874 at 300 epochs -> 0.895 at 1000, QD ratio 0.864 -> 0.899,
+# the VAE's own 0.909 / 0.911. `pdiff evaluate latents`: the sampled latent's median distance to its elite's own
+# fell from 0.586 to 0.059 of the nearest-neighbour gap (recall 0.980 -> 1.000).
 #   pdiff fit --config conf/walker2d_1000/ldm.yaml
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
@@ -18,7 +21,7 @@ data:
     archive_path: data/walker2d_cma_50x50_t1000.safetensors
     val_fraction: 0.0
 trainer:
-  max_epochs: 300
+  max_epochs: 1000
   default_root_dir: runs/walker2d_1000/ldm
 rollout:
   every_n_epochs: 100

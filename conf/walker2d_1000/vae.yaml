@@ -2,8 +2,8 @@
 # VAE recipe: the parameter loss, a 16x4x4 latent (256 numbers per policy; 4x4x4 reached coverage ratio 0.695,
 # this 0.715), 300 epochs (39 steps each: 11,700 optimiser steps), rollouts every 25 epochs. Stage 2,
 # conf/walker2d_1000/vae_action.yaml, fine-tunes it with the action loss (coverage ratio 0.755 -> 0.854 at 2 episodes).
-#   pdiff fit --config conf/walker2d_1000/vae.yaml          # 33 min on one core
-#   pdiff fit --config conf/walker2d_1000/vae_action.yaml   # then this, 12 min
+#   pdiff fit --config conf/walker2d_1000/vae.yaml          # 27 min on one core
+#   pdiff fit --config conf/walker2d_1000/vae_action.yaml   # then this, 10 min (and vae_action100.yaml, 10 min)
 # The checkpoint kept as "best" is the one with the lowest val/action_rel_error: over 9 checkpoints of two runs it
 # ranked them as the whole archive's coverage ratio does (Spearman -0.93; the CVT-50 subset's coverage ratio +0.73,
 # the parameter loss -0.72; benchmarks/monitor_tracking.py). With val_fraction 0 it is every elite, rollout-free.

@@ -3,11 +3,12 @@
 # 3e-4 on a cosine over 100 epochs. Measured at its epoch-50 checkpoint (2 episodes, seed 0,
 # reports/tolerance/walker2d_1000; noise floor 1.014): coverage ratio 0.854 -> 0.930, QD ratio 0.872 -> 0.927,
 # reward ratio 1.062 -> 1.011, whole-archive action error 0.146 -> 0.131, while the parameter loss grows
-# (0.364 -> 0.42): the decoder trades weight accuracy for behaviour. The run was stopped there, so epochs 51-100 of
-# this schedule are not measured; the checkpoint kept as best is the one with the lowest val/action_rel_error.
-#   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, 33 min on one core
-#   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 12 min
-#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 12 min (6 min to the measured epoch 50)
+# (0.364 -> 0.42): the decoder trades weight accuracy for behaviour. At epoch 100 (last.ckpt) the action error is
+# 0.112 and, at 10 episodes (reports/walker2d_1000/vae_action100_s0), the coverage ratio 0.909 and QD ratio 0.911
+# against a noise floor of 1.002 / 1.005. The checkpoint kept as best is the one with the lowest val/action_rel_error.
+#   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, 27 min on one core
+#   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 10 min
+#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 10 min
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
