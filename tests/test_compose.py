@@ -304,3 +304,17 @@ def test_labels_file_replaces_the_archives_labels(tiny_models, tmp_path) -> None
                     "--label-exclude", "hop", *TINY_RUN) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["labels"] == ["walk forward slowly"]
+
+
+def test_text_via_measures_composes_labels_with_a_measure_model(tiny_models, tmp_path) -> None:
+    """--text-via-measures: the measure LDM answers each requested label through the archive's label prior."""
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({str(i): ("hop in place" if i % 2 else "walk forward slowly") for i in range(30)}))
+    out = tmp_path / "out"
+    assert _compose("--checkpoint", str(tiny_models["ldm"]), "--labels", str(labels), "--text-via-measures",
+                    "--out", str(out), "--with-baseline", *TINY_RUN) == 0
+    report = json.loads((out / "report.json").read_text())
+    _check_common(report, out)
+    assert report["conditioning"] == "text" and report["text_via_measures"] is True
+    assert report["labels"] == ["hop in place", "walk forward slowly"]
+    assert report["archive_baseline"]["answers"] == "an elite with the label"

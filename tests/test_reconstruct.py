@@ -363,3 +363,31 @@ def test_cell_hit_rate_counts_policies_landing_in_their_originals_cell():
 
     got = cell_hit_rate(archive, rollouts(orig_m, [False] * 4), rollouts(gen_m, [False, False, False, True]))
     assert got == 0.5
+
+
+def test_text_via_measures_reconstructs_from_labels_and_scores_them(tiny_models, tmp_path, capsys):
+    """--text-via-measures: a measure LDM conditioned on each elite's label through the archive's label prior."""
+    archive = tiny_models["archive"]
+    labels = tmp_path / "labels.json"
+    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    out = tmp_path / "via"
+    assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["ldm"]), "--out", str(out),
+                "--labels", str(labels), "--text-via-measures", "--label-episodes", "2", "--num-steps", "5",
+                "--no-tensorboard", "--quiet", *EVAL_ROLLOUT_ARGS) == 0
+    report = _report(out)
+    assert report["model"] == "ldm" and report["conditioning"] == "text_via_measures"
+    assert sum(v["count"] for v in report["label_accuracy_per_label"].values()) == 30
+    assert 0.0 <= report["label_accuracy"] <= 1.0 and 0.0 < report["coverage_ratio"]
+    capsys.readouterr()
+    # Refused, one line each, before any rollout: without labels, and for a model that is not a measure LDM.
+    for checkpoint, extra, expected in (
+        (tiny_models["ldm"], (), "needs --labels"),
+        (tiny_models["vae"], ("--labels", str(labels)), "this is a VAE"),
+        (tiny_models["ldm_text"], ("--labels", str(labels)), "this is a text-conditioned LDM"),
+    ):
+        refused = tmp_path / f"refused_{checkpoint.stem}"
+        assert _run("evaluate", "reconstruct", "--checkpoint", str(checkpoint), "--out", str(refused),
+                    "--text-via-measures", *extra, "--quiet", *EVAL_ROLLOUT_ARGS) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0], err
+        assert not refused.exists() or not (refused / "report.json").exists()

@@ -19,9 +19,11 @@ from lightning_pdiff.cli.options import (
     add_read_options,
     add_sampling_options,
     add_text_encoder_option,
+    add_text_via_measures_option,
     check_sampling,
     read_options,
     refuse_existing,
+    text_via_measures,
 )
 
 REPORT_NAME = "report.json"
@@ -62,14 +64,18 @@ def cmd_compose(args: argparse.Namespace) -> int:
         from lightning_pdiff.data.datamodules import load_labels_json
 
         archive.labels = load_labels_json(args.labels, len(archive))
-    pool = condition_pool(archive, loaded, args.protocol, args.label_filter, args.label_exclude)
+    generator = loaded.model
+    if args.text_via_measures:
+        generator = text_via_measures(loaded, archive, args.labels)
+    pool = condition_pool(archive, loaded, args.protocol, args.label_filter, args.label_exclude,
+                          conditioning="text" if args.text_via_measures else None)
     env, backend = composition_env(archive, args.env, args.backend)
     evaluator = CompositionEvaluator(env, loaded.model.policy_spec, args.envs, args.segments, args.segment_length,
                                      backend)
     start = time.perf_counter()
     evaluator.compile()
     compiled = time.perf_counter()
-    result = run_composition(loaded.model, evaluator, pool, args.trials, args.success_fraction, args.seed,
+    result = run_composition(generator, evaluator, pool, args.trials, args.success_fraction, args.seed,
                              args.guidance_scale, args.num_steps, sampler=args.sampler)
     elapsed = {"compile": compiled - start, "run": time.perf_counter() - compiled}
     report = composition_report(
@@ -78,6 +84,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
         label_filter=args.label_filter,
         label_exclude=args.label_exclude, plot=PLOT_NAME, elapsed=elapsed,
     )
+    report["text_via_measures"] = bool(args.text_via_measures)
     if args.with_baseline:
         # The same seed: the same conditions and env resets, answered by the archive's own elites.
         baseline = run_composition(ArchiveBaseline(archive), evaluator, pool, args.trials, args.success_fraction,
@@ -123,6 +130,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trials", type=int, default=10, help="trials (success rate is averaged over them)")
     p.add_argument("--success-fraction", type=float, default=0.8,
                    help="share of the episode a robot must survive for a success")
+    add_text_via_measures_option(p)
     p.add_argument("--label-filter", help="text models: only labels containing this substring (case-insensitive)")
     p.add_argument("--label-exclude", help="text models: drop labels containing this substring (case-insensitive)")
     p.add_argument("--seed", type=int, default=0, help="seed of the conditions, sampling noise and env resets")

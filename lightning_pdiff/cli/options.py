@@ -136,6 +136,33 @@ def add_sampling_options(p: argparse.ArgumentParser) -> None:
                    help="diffusion sampler: dpm_solver (DPM-Solver++(2M)) or ddim (default: the model's)")
 
 
+def add_text_via_measures_option(p: argparse.ArgumentParser) -> None:
+    """``--text-via-measures``: a measure LDM answers text labels through the archive's label prior."""
+    p.add_argument("--text-via-measures", action="store_true",
+                   help="with a measure-conditioned LDM and --labels: condition on the labels, each turned into the "
+                   "measures of an archive elite that carries it, which the LDM then generates for")
+
+
+def text_via_measures(loaded: Any, archive: Archive, labels_path: Path | None) -> Any:
+    """The :class:`~lightning_pdiff.models.ldm.label_prior.TextViaMeasures` generator of ``--text-via-measures``
+    for ``loaded``, with the label prior of ``archive``'s labels (read from ``labels_path``).
+
+    Raises:
+        ValueError: no ``--labels``, or the checkpoint is not a measure-conditioned LDM (the message names it).
+    """
+    from lightning_pdiff.models.ldm.label_prior import LabelMeasurePrior, TextViaMeasures
+
+    if labels_path is None or archive.labels is None:
+        raise ValueError("--text-via-measures needs --labels (the labels JSON its prior reads)")
+    if loaded.kind != "ldm" or loaded.conditioning != "measures":
+        what = "a VAE" if loaded.kind != "ldm" else f"a {loaded.conditioning}-conditioned LDM"
+        raise ValueError(f"{loaded.path}: --text-via-measures needs a measure-conditioned LDM, this is {what}")
+    try:
+        return TextViaMeasures(loaded.model, LabelMeasurePrior(archive.labels, archive.measures))
+    except ValueError as e:
+        raise ValueError(f"{labels_path}: {e}") from e
+
+
 def check_sampling(num_steps: int | None, seed: int | None = None) -> None:
     """Refuse a non-positive ``--num-steps`` and a ``--seed`` outside ``[0, 2**32)``."""
     if seed is not None and not 0 <= seed < MAX_SEED:

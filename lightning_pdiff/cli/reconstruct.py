@@ -27,10 +27,12 @@ from lightning_pdiff.cli.options import (
     add_read_options,
     add_sampling_options,
     add_text_encoder_option,
+    add_text_via_measures_option,
     check_sampling,
     read,
     read_options,
     refuse_existing,
+    text_via_measures,
 )
 
 if TYPE_CHECKING:  # imported when a command runs, not by `pdiff --help`
@@ -39,6 +41,7 @@ if TYPE_CHECKING:  # imported when a command runs, not by `pdiff --help`
     from lightning_pdiff.evaluation.fidelity import RolloutSettings, SeedResult
     from lightning_pdiff.evaluation.rollout_cache import RolloutCache
     from lightning_pdiff.models.ldm import LatentDiffusionModule
+    from lightning_pdiff.models.ldm.label_prior import TextViaMeasures
     from lightning_pdiff.models.protocols import PolicySource
 
 REPORT = "report.json"
@@ -78,6 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --labels: episodes per policy for the label accuracy (each generated policy's "
                    "behaviour labelled with the thresholds `pdiff archive label` wrote beside --labels); 0 skips it")
     add_text_encoder_option(p)
+    add_text_via_measures_option(p)
     add_sampling_options(p)
     _add_rollout_options(p)
     add_read_options(p)
@@ -115,7 +119,7 @@ class GeneratorSource:
     """A diffusion model's ``make_policies`` with chosen sampling settings (a
     :class:`~lightning_pdiff.models.protocols.PolicySource`; the report calls it with a seed)."""
 
-    def __init__(self, model: LatentDiffusionModule, guidance_scale: float | None, num_steps: int | None,
+    def __init__(self, model: LatentDiffusionModule | TextViaMeasures, guidance_scale: float | None, num_steps: int | None,
                  sampler: str | None = None) -> None:
         self.model, self.guidance_scale, self.num_steps, self.sampler = model, guidance_scale, num_steps, sampler
 
@@ -238,14 +242,19 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             raise ValueError(f"--label-episodes must be >= 0, got {args.label_episodes}")
         check_scorable(archive.env.name, archive.labels, str(args.labels))
         thresholds = read_thresholds(thresholds_path(args.labels))
-    if loaded.kind == "ldm":
-        source: PolicySource = GeneratorSource(model, args.guidance_scale, args.num_steps, args.sampler)
+    conditioning = loaded.conditioning
+    if args.text_via_measures:
+        source: PolicySource = GeneratorSource(text_via_measures(loaded, archive, args.labels), args.guidance_scale,
+                                               args.num_steps, args.sampler)
+        name, conditioning = "LDM (text via measures)", "text_via_measures"
+    elif loaded.kind == "ldm":
+        source = GeneratorSource(model, args.guidance_scale, args.num_steps, args.sampler)
         name = f"LDM ({loaded.conditioning})"
     else:
         source, name = model, "VAE reconstruction"
     extra = {
         "model": loaded.kind,
-        "conditioning": loaded.conditioning,
+        "conditioning": conditioning,
         "checkpoint": str(args.checkpoint),
         "archive": str(archive_path),
         "guidance_scale": args.guidance_scale if loaded.kind == "ldm" else None,

@@ -569,14 +569,16 @@ def run_composition(model: PolicyGenerator, evaluator: CompositionEvaluator, poo
 
 # -------------------------------------------------------------------------------------------------- report
 def condition_pool(archive: Archive, loaded: LoadedModel, protocol: Protocol = "archive",
-                   label_filter: str | None = None, label_exclude: str | None = None) -> ConditionPool:
+                   label_filter: str | None = None, label_exclude: str | None = None,
+                   conditioning: str | None = None) -> ConditionPool:
     """The conditions composition draws for ``loaded``'s model from ``archive``: its distinct labels (optionally
-    filtered) for a text model, its elites' measures for a measure model.
+    filtered) for a text model, its elites' measures for a measure model. ``conditioning="text"`` draws labels
+    for a measure model too (text through measures, :mod:`lightning_pdiff.models.ldm.label_prior`).
 
     Raises:
         ValueError: a label filter for a measure model, no label left, or another number of measures.
     """
-    if loaded.conditioning == "text":
+    if (conditioning or loaded.conditioning) == "text":
         labels = label_pool(archive.labels, label_filter, label_exclude)
         return ConditionPool("text", labels=labels, protocol=protocol)
     if label_filter is not None or label_exclude is not None:
