@@ -35,6 +35,13 @@ def _report(out: Path) -> dict:
     return json.loads((out / "report.json").read_text())
 
 
+def _label_file(archive: Path, folder: Path) -> Path:
+    """``pdiff archive label`` of the tiny archive (2 episodes): the labels JSON and its thresholds beside it."""
+    labels = folder / "labels.json"
+    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    return labels
+
+
 class Identity:
     """A "model" that returns the elites themselves."""
 
@@ -299,9 +306,7 @@ def test_rollouts_shared_across_ranks_equal_one_process():
 
 
 def test_text_reconstruct_reports_label_accuracy_beside_the_archives_own(tiny_models, tmp_path, capsys):
-    archive = tiny_models["archive"]
-    labels = tmp_path / "labels.json"
-    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    labels = _label_file(tiny_models["archive"], tmp_path)
     out = tmp_path / "text"
     assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["ldm_text"]), "--out", str(out),
                 "--labels", str(labels), "--label-episodes", "2", "--num-steps", "5", "--no-tensorboard", "--quiet",
@@ -318,9 +323,7 @@ def test_text_reconstruct_reports_label_accuracy_beside_the_archives_own(tiny_mo
 
 
 def test_a_vae_reports_label_accuracy_too_the_ceiling_of_its_text_model(tiny_models, tmp_path):
-    archive = tiny_models["archive"]
-    labels = tmp_path / "labels.json"
-    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    labels = _label_file(tiny_models["archive"], tmp_path)
     out = tmp_path / "vae"
     assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["vae"]), "--out", str(out),
                 "--labels", str(labels), "--label-episodes", "2", "--no-tensorboard", "--quiet",
@@ -367,9 +370,7 @@ def test_cell_hit_rate_counts_policies_landing_in_their_originals_cell():
 
 def test_text_via_measures_reconstructs_from_labels_and_scores_them(tiny_models, tmp_path, capsys):
     """--text-via-measures: a measure LDM conditioned on each elite's label through the archive's label prior."""
-    archive = tiny_models["archive"]
-    labels = tmp_path / "labels.json"
-    assert _run("archive", "label", str(archive), "--out", str(labels), "--episodes", "2") == 0
+    labels = _label_file(tiny_models["archive"], tmp_path)
     out = tmp_path / "via"
     assert _run("evaluate", "reconstruct", "--checkpoint", str(tiny_models["ldm"]), "--out", str(out),
                 "--labels", str(labels), "--text-via-measures", "--label-episodes", "2", "--num-steps", "5",
