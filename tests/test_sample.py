@@ -95,6 +95,35 @@ def test_text_policy_reproduces_the_generators_actions(tiny_models, tmp_path):
     assert policy.metadata["condition"] == {"text": TEXT}
 
 
+def test_text_via_measures_samples_the_measure_model_at_a_labelled_elites_measures(tiny_models, tmp_path, capsys):
+    from lightning_pdiff.archive import load_archive
+    from lightning_pdiff.models.ldm.label_prior import LabelMeasurePrior
+
+    archive = load_archive(tiny_models["archive"])
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({str(i): ("hop in place" if i % 3 else "walk forward slowly") for i in range(30)}))
+    out = tmp_path / "via.safetensors"
+    assert sample(tiny_models, out, "--text", "walk forward slowly", "--labels", str(labels),
+                  "--text-via-measures") == 0
+    meta = load_policy(out).metadata
+    walkers = archive.measures[[i for i in range(30) if i % 3 == 0]].tolist()
+    target = meta["condition"]["measures"]
+    assert any(target == pytest.approx(m) for m in walkers), target
+    assert meta["condition"]["text"] == "walk forward slowly" and meta["conditioning"] == "measures"
+    prior = LabelMeasurePrior(["hop in place" if i % 3 else "walk forward slowly" for i in range(30)],
+                              archive.measures)
+    assert target == pytest.approx(prior.sample(["walk forward slowly"], seed=SEED)[0].tolist())
+    generated = load_model(tiny_models["ldm"]).model.generate(measures=[target], seed=SEED)
+    check_reproduces(load_policy(out), generated)
+    assert "through the label prior" in capsys.readouterr().out
+    # A label no elite carries: one line, nothing written.
+    missing = tmp_path / "missing.safetensors"
+    assert sample(tiny_models, missing, "--text", "moonwalk", "--labels", str(labels), "--text-via-measures") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'moonwalk'" in err[0] and str(labels) in err[0]
+    assert not missing.exists()
+
+
 def test_load_policy_needs_neither_lightning_nor_jax(measure_policy, tmp_path):
     code = (
         "import sys, torch, lightning_pdiff\n"

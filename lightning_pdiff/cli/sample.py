@@ -4,6 +4,7 @@
 
     pdiff sample --checkpoint ldm.ckpt --measures 0.3 0.7 --out policy.safetensors [--render episode.html]
     pdiff sample --checkpoint ldm_text.ckpt --text "run forward quickly" --out policy.safetensors
+    pdiff sample --checkpoint ldm.ckpt --text "run forward quickly" --labels labels.json --text-via-measures ...
 
 The file opens with :func:`lightning_pdiff.load_policy` (torch and safetensors only). The env is recorded in it;
 it comes from ``--env/--backend/--episode-length`` where given, else from the archive the model was trained on.
@@ -19,10 +20,12 @@ from typing import TYPE_CHECKING, Any
 from lightning_pdiff.cli.options import (
     add_sampling_options,
     add_text_encoder_option,
+    add_text_via_measures_option,
     check_sampling,
     env_name,
     finite_float,
     refuse_existing,
+    text_via_measures,
 )
 
 if TYPE_CHECKING:  # imported when used: building the `pdiff` parser must not load Lightning
@@ -39,9 +42,31 @@ def _warn_outside_grid(measures: list[float], archive: Archive | None) -> None:
 
 
 def _describe(condition: dict[str, Any]) -> str:
-    if "measures" in condition:
-        return "measures " + " ".join(f"{m:g}" for m in condition["measures"])
+    measures = " ".join(f"{m:g}" for m in condition.get("measures", ()))
+    if "text" in condition and measures:
+        return f"text {condition['text']!r} through the label prior's measures {measures}"
+    if measures:
+        return "measures " + measures
     return f"text {condition['text']!r}"
+
+
+def _via_measures(args: argparse.Namespace, loaded: Any, archive: Archive | None, why_no_archive: str
+                  ) -> dict[str, Any]:
+    """``--text-via-measures``: the measures of an elite labelled ``--text`` (drawn with ``--seed``), and the text."""
+    from lightning_pdiff.data.datamodules import load_labels_json
+
+    if args.text is None:
+        raise ValueError("--text-via-measures needs --text")
+    if archive is None:
+        raise ValueError(f"{loaded.path}: --text-via-measures needs the training archive ({why_no_archive})")
+    if args.labels is not None:
+        archive.labels = load_labels_json(args.labels, len(archive))
+    generator = text_via_measures(loaded, archive, args.labels)
+    try:
+        measures = generator.prior.sample([args.text], seed=args.seed)[0]
+    except ValueError as e:
+        raise ValueError(f"{args.labels}: {e}") from e
+    return {"measures": [float(m) for m in measures], "text": args.text, "via": "label prior"}
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -72,8 +97,11 @@ def cmd_sample(args: argparse.Namespace) -> int:
     from lightning_pdiff.models.loading import load_generator, model_env, training_archive_if_readable
 
     loaded = load_generator(args.checkpoint, text_encoder=args.text_encoder)
-    condition = policy_condition(loaded, args.measures, args.text)
     archive, why_no_archive = training_archive_if_readable(loaded)
+    if args.text_via_measures:
+        condition = _via_measures(args, loaded, archive, why_no_archive)
+    else:
+        condition = policy_condition(loaded, args.measures, args.text)
     env = model_env(loaded, archive, why_no_archive, args.env, args.backend, args.episode_length)
     if args.render is not None:
         check_backend(env["backend"])  # Brax v1 or an unknown backend cannot be replayed
@@ -102,6 +130,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     condition.add_argument("--measures", type=finite_float, nargs="+", metavar="M", help="target measures (k values)")
     condition.add_argument("--text", help="text description of the behaviour (text-conditioned models)")
     add_text_encoder_option(p)
+    add_text_via_measures_option(p)
+    p.add_argument("--labels", type=Path, help="with --text-via-measures: labels JSON {elite index: label} of the "
+                   "training archive (e.g. from `pdiff archive label`)")
     p.add_argument("--out", required=True, help="policy file to write (.safetensors)")
     p.add_argument("--overwrite", action="store_true", help="replace --out (and --render) if they exist")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (also the rendered episode's start state)")
