@@ -171,6 +171,36 @@ def test_label_hits_compare_behaviour_classes_not_strings():
         label_hits(archive, ["dance the tango"] * 3, feats, T)
 
 
+def test_label_accuracy_reads_the_archives_own_rollouts_from_the_cache(tmp_path, monkeypatch):
+    """The archive's own re-rolled elites (the label noise floor) do not depend on the model: a second labelled
+    report on one archive rolls out only the model's policies and gives the same figures."""
+    import torch
+
+    from lightning_pdiff.archive import PolicySpec
+    from lightning_pdiff.evaluation import label_accuracy as la
+    from lightning_pdiff.evaluation.rollout_cache import RolloutCache
+    from lightning_pdiff.qd.labels import label_archive
+    from lightning_pdiff.testing.fixtures import make_archive
+
+    archive = make_archive(6, PolicySpec(17, 6, (16, 16)), grid_dims=(5, 5), episode_length=50)
+    labels, thresholds = label_archive(archive, episodes=2, seed=0)
+    policies = tuple(torch.as_tensor(np.asarray(a)) for a in (archive.params, archive.obs_mean, archive.obs_var))
+    calls = []
+    real = la.rollout_features
+    monkeypatch.setattr(la, "rollout_features", lambda *a, **k: calls.append(k.get("params") is None) or real(*a, **k))
+    cache = RolloutCache(tmp_path / "cache")
+    first = la.label_accuracy(archive, labels, thresholds, policies, episodes=2, seed=0, cache=cache)
+    assert calls == [False, True] and len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    calls.clear()
+    second = la.label_accuracy(archive, labels, thresholds, policies, episodes=2, seed=0, cache=cache)
+    assert calls == [False]  # only the generated policies
+    assert second == first
+    # Another seed or episode count is another entry, never a stale hit.
+    calls.clear()
+    la.label_accuracy(archive, labels, thresholds, policies, episodes=1, seed=0, cache=cache)
+    assert calls == [False, True]
+
+
 def test_label_accuracy_is_one_for_the_elites_that_were_labelled(tmp_path):
     import torch
 

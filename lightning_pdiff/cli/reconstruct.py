@@ -262,14 +262,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "sampler": args.sampler if loaded.kind == "ldm" else None,
         **model_compression(model, len(archive), archive.spec),
     }
-    report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet, _cache(args))
+    cache = _cache(args)
+    report, results = reconstruction_report(source, archive, args.seeds, settings, extra, not args.quiet, cache)
     if thresholds is not None:
         from lightning_pdiff.evaluation.fidelity import source_policies
         from lightning_pdiff.evaluation.label_accuracy import label_accuracy
 
         seed = args.seeds[0]
         policies = source_policies(source, archive, seed, settings.generate_batch)
-        report.update(label_accuracy(archive, archive.labels, thresholds, policies, args.label_episodes, seed=seed))
+        report.update(label_accuracy(archive, archive.labels, thresholds, policies, args.label_episodes, seed=seed,
+                                     cache=cache))
     write_outputs(args.out, report, results, name, not args.no_tensorboard)
     _print_summary(args.out, report)
     return 0

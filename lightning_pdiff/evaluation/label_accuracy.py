@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Sequence
+from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,9 +21,13 @@ from lightning_pdiff.qd.labels import LabelThresholds, behaviour_of, label_behav
 
 if TYPE_CHECKING:
     from lightning_pdiff.archive import Archive
+    from lightning_pdiff.evaluation.rollout_cache import RolloutCache
 
 #: Added to the seed for the noise floor's reset keys (disjoint from the generated policies' keys).
 LABEL_NOISE_SEED_OFFSET = 2_000_003
+
+#: The labelling features :func:`rollout_features` returns (what a cache entry must hold).
+FEATURES = ("measures", "speeds", "lengths", "heights", "pitches")
 
 
 def check_scorable(env: str, labels: Sequence[str], where: str) -> None:
@@ -57,10 +62,36 @@ def accuracy_summary(env: str, requested: Sequence[str], hits: np.ndarray) -> di
     }
 
 
+def archive_features(archive: Archive, episodes: int, batch_size: int, seed: int,
+                     cache: RolloutCache | None = None) -> dict[str, np.ndarray]:
+    """:func:`rollout_features` of the archive's own elites, read from ``cache`` when it holds them.
+
+    They do not depend on the model, so every labelled reconstruct run after the first on one archive skips this
+    pass. The key covers the elites' bytes, the rollout settings, the seed and the platform (as for fidelity's
+    passes); the thresholds are applied after, so relabelling never invalidates an entry.
+    """
+    if cache is None:
+        return rollout_features(archive, episodes, batch_size, seed)
+    from lightning_pdiff.evaluation.fidelity import archive_policies
+    from lightning_pdiff.evaluation.rollout_cache import rollout_key
+
+    env = archive.env
+    settings = SimpleNamespace(_key=("label_features", env.name if env else None, env.backend if env else None,
+                                     env.episode_length if env else None, int(episodes), int(batch_size)))
+    key = rollout_key(settings, archive_policies(archive), seed)
+    hit = cache.get(key)
+    if hit is not None and all(name in hit for name in FEATURES):
+        return {name: hit[name] for name in FEATURES}
+    features = rollout_features(archive, episodes, batch_size, seed)
+    cache.put(key, features)
+    return features
+
+
 def label_accuracy(archive: Archive, labels: Sequence[str], thresholds: LabelThresholds,
                    policies: tuple[torch.Tensor, torch.Tensor, torch.Tensor], episodes: int = 4, seed: int = 0,
-                   batch_size: int = 64) -> dict[str, object]:
-    """Label accuracy of ``policies`` (one per elite, made for ``labels[i]``) and of the archive's own elites.
+                   batch_size: int = 64, cache: RolloutCache | None = None) -> dict[str, object]:
+    """Label accuracy of ``policies`` (one per elite, made for ``labels[i]``) and of the archive's own elites
+    (their rollouts read from ``cache`` when given and held there).
 
     Returns:
         ``label_accuracy``, ``label_accuracy_per_label``, ``noise_floor_label_accuracy``,
@@ -74,7 +105,7 @@ def label_accuracy(archive: Archive, labels: Sequence[str], thresholds: LabelThr
     params, mean, var = (np.ascontiguousarray(t.detach().cpu().float().numpy()) for t in policies)
     gen = rollout_features(archive, episodes, batch_size, seed, params=params, obs_mean=mean, obs_var=var)
     hits, _ = label_hits(archive, labels, gen, thresholds)
-    own = rollout_features(archive, episodes, batch_size, seed + LABEL_NOISE_SEED_OFFSET)
+    own = archive_features(archive, episodes, batch_size, seed + LABEL_NOISE_SEED_OFFSET, cache)
     floor, _ = label_hits(archive, labels, own, thresholds)
     g, f = accuracy_summary(env, labels, hits), accuracy_summary(env, labels, floor)
     return {
