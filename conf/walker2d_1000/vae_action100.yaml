@@ -1,14 +1,14 @@
 # walker2d, 1000-step archive: stage 3 of the measured VAE recipe. It starts from stage 2's weights
 # (conf/walker2d_1000/vae_action.yaml) and weighs the action loss 10x more (functional_weight 100): a fresh Adam at
-# 3e-4 on a cosine over 100 epochs. Measured at its epoch-50 checkpoint (2 episodes, seed 0,
-# reports/tolerance/walker2d_1000; noise floor 1.014): coverage ratio 0.854 -> 0.930, QD ratio 0.872 -> 0.927,
-# reward ratio 1.062 -> 1.011, whole-archive action error 0.146 -> 0.131, while the parameter loss grows
-# (0.364 -> 0.42): the decoder trades weight accuracy for behaviour. At epoch 100 (last.ckpt) the action error is
-# 0.112 and, at 10 episodes (reports/walker2d_1000/vae_action100_s0), the coverage ratio 0.909 and QD ratio 0.911
-# against a noise floor of 1.002 / 1.005. The checkpoint kept as best is the one with the lowest val/action_rel_error.
+# 3e-4 on a cosine over 250 epochs. The parameter loss grows while the action error falls: the decoder trades
+# weight accuracy for behaviour. Whole-archive action error (val/action_rel_error): 0.164 at epoch 0, 0.112 after
+# 100 epochs (the earlier length), 0.092 after 250. At 10 episodes over seeds 0, 1, 2
+# (reports/walker2d_1000/vae_action100_e250_s012, 2-core AMD EPYC): coverage ratio 0.926 +- 0.008, QD ratio
+# 0.930 +- 0.008, reward ratio 1.012, against a noise floor of 1.007 / 1.008 (100 epochs, seed 0: 0.909 / 0.911).
+# The checkpoint kept as best is the one with the lowest val/action_rel_error.
 #   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, 27 min on one core
 #   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 10 min
-#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 10 min
+#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 25-29 min
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
@@ -26,7 +26,7 @@ data:
     archive_path: data/walker2d_cma_50x50_t1000.safetensors
     val_fraction: 0.0
 trainer:
-  max_epochs: 100
+  max_epochs: 250
   gradient_clip_val: 1.0
   default_root_dir: runs/walker2d_1000/vae_action100
 rollout:
