@@ -1,3 +1,8 @@
+# Recommended for text on this archive: no text model at all, but the measure LDM of conf/walker2d_1000/ldm.yaml
+# with --text-via-measures and --labels (README "Text through measures"): label accuracy 53.7% against the
+# archive's own 78.6% (0.68x), composition 32 / 31 / 9% against the archive baseline's 32 / 33 / 10%. This file
+# stays for a text that no elite carries (a paraphrase through the encoder), where the label prior refuses.
+#
 # walker2d, 1000-step archive: a text-conditioned LDM on every elite's coarse behaviour label
 # (data/walker2d_cma_50x50_t1000.coarse.labels.json, `pdiff archive label --level coarse`: direction, speed terciles
 # and gait, 40 classes), through a real pretrained encoder that works offline: all-MiniLM-L6-v2 from the
