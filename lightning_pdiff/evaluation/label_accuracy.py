@@ -70,14 +70,14 @@ def archive_features(archive: Archive, episodes: int, batch_size: int, seed: int
     pass. The key covers the elites' bytes, the rollout settings, the seed and the platform (as for fidelity's
     passes); the thresholds are applied after, so relabelling never invalidates an entry.
     """
-    if cache is None:
+    if cache is None or archive.env is None:  # no env: rollout_features refuses, naming the file
         return rollout_features(archive, episodes, batch_size, seed)
     from lightning_pdiff.evaluation.fidelity import archive_policies
     from lightning_pdiff.evaluation.rollout_cache import rollout_key
 
     env = archive.env
-    settings = SimpleNamespace(_key=("label_features", env.name if env else None, env.backend if env else None,
-                                     env.episode_length if env else None, int(episodes), int(batch_size)))
+    settings = SimpleNamespace(_key=("label_features", env.name, env.backend, env.episode_length, int(episodes),
+                                     int(batch_size)))
     key = rollout_key(settings, archive_policies(archive), seed)
     hit = cache.get(key)
     if hit is not None and all(name in hit for name in FEATURES):
