@@ -6,7 +6,9 @@ checkpoint, then times, at paper sizes (UNet base 64, (1, 2, 4), 600 cosine step
 * a LatentDiffusionModule training step at batch 32 inside ``Trainer.fit`` (latents cached at fit start), with
   measure conditioning and with text conditioning (a random encoder of Flan-T5-Small's shape and the byte
   tokenizer, or ``--text-encoder DIR`` for a real local one), fine-tuned end to end;
-* the bare UNet step (loss, backward, fused AdamW) for comparison with the research code's UNet alone;
+* the bare UNet step (loss, backward, fused AdamW) for comparison with the research code's UNet alone, and at
+  larger batches (``--batch-sizes``): on one thread of a 2-core AMD EPYC the recipe's UNet (16x4x4 latents) cost
+  1.62 ms per latent at batch 32, 0.94 at 128 and 0.85 at 256;
 * sampling 50 latents with 100 DDIM steps (eta 0), without guidance and with guidance (two passes per step),
   through the sampling path (:class:`~lightning_pdiff.models.ldm.sampling.SamplingUNet`), and once through the
   module's forward at every step (the reference path, ``fast=False``) for comparison.
@@ -104,10 +106,10 @@ def _fit_steps(model: LatentDiffusionModule, dm: LatentDataModule, steps: int, w
     return statistics.median(timer.times[warmup:])
 
 
-def _bare_unet_step(model: LatentDiffusionModule, repeats: int) -> tuple[float, float]:
-    """Loss + backward + fused AdamW on random latents at batch 32: the UNet alone, no Lightning loop."""
+def _bare_unet_step(model: LatentDiffusionModule, repeats: int, batch: int = 32) -> tuple[float, float]:
+    """Loss + backward + fused AdamW on random latents at ``batch``: the UNet alone, no Lightning loop."""
     opt = torch.optim.AdamW(model.diffusion.parameters(), lr=1e-3, fused=True)
-    z, m = torch.randn(32, *model.latent_shape), torch.rand(32, 2)
+    z, m = torch.randn(batch, *model.latent_shape), torch.rand(batch, 2)
     model.train()
 
     def step() -> None:
@@ -133,6 +135,12 @@ def _time_unet(
     bare, bare_cpu = _bare_unet_step(model, ns.steps)
     print(f"[{name}] bare UNet step (loss + backward + fused AdamW), batch 32: median {bare:.4f} s "
           f"(process CPU {bare_cpu:.4f} s)")
+    for batch in ns.batch_sizes:
+        if batch != 32:
+            wall, cpu = _bare_unet_step(model, ns.steps, batch)
+            print(f"[{name}] bare UNet step, batch {batch}: median {wall:.4f} s (process CPU {cpu:.4f} s), "
+                  f"{1e3 * cpu / batch:.3f} ms per latent, x{(bare_cpu / 32) / (cpu / batch):.2f} the latents per "
+                  "CPU second of batch 32")
     model.eval()
     sample_s, sample_cpu = _timed_wall_cpu(
         lambda: model.sample_latents(measures, num_steps=100, guidance_scale=1.0, sampler="ddim"), ns.repeats
@@ -157,6 +165,8 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=3, help="sampling runs (median)")
     parser.add_argument("--elites", type=int, default=512)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64, 128, 256],
+                        help="the bare UNet step is also timed at these batch sizes (cost per latent)")
     parser.add_argument(
         "--threads",
         type=int,

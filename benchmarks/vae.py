@@ -11,6 +11,11 @@ The last line printed is ``train_step_s=<median> decode_per_s=<rate>``.
 The research code's design, measured on a 2-core machine of this kind (torch 2.13, 2 threads, batch 32, GHN16):
 train step 0.79 s (walker2d) and 2.08 s (humanoid); decode 481 and 155 policies/s at batch 256.
 
+The train step is also timed with the encoder's patch layer run as the strided convolution it is equivalent to
+(``conv patch``), beside the default (``MatrixEncoder.patchify``: patches cut out and multiplied in one GEMM,
+channels-last output), and the ratio printed. The 1000-step recipe's model (``--ghn-hidden 32 --latent-shape 16 4
+4``, one thread) on a 2-core AMD EPYC: 0.096 s with the convolution, 0.065 s with the GEMM.
+
 Where the time went there, and what this design does instead: every weight matrix was predicted at the largest
 size and cut down (here each tile of rows has an exactly sized dictionary, so each decoder weight is used once per
 policy and nothing is thrown away); new policy modules were built on every decode (here decoding is a few batched
@@ -24,10 +29,11 @@ times; ``OMP_WAIT_POLICY=PASSIVE`` (set before Python starts) shows the timings 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 #: Policy shapes of the benchmarked archives: ``(obs_dim, action_dim)``, hidden (128, 128).
@@ -52,12 +58,32 @@ def _timed(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> list[float]:
     return times
 
 
+@contextlib.contextmanager
+def _patch_by_convolution() -> Iterator[None]:
+    """Every matrix encoder runs its patch layer as ``nn.Conv2d`` (the layer's own module) while inside."""
+    import torch.nn.functional as F
+
+    from lightning_pdiff.models.vae.torch_model import MatrixEncoder
+
+    def by_conv(self: MatrixEncoder, w: Any) -> Any:
+        x = w.unsqueeze(1)
+        return self.patch(F.pad(x, self.pad) if any(self.pad) else x)
+
+    gemm = MatrixEncoder.patchify
+    MatrixEncoder.patchify = by_conv  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        MatrixEncoder.patchify = gemm  # type: ignore[method-assign]
+
+
 def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--spec", choices=sorted(SPECS), default="walker2d")
     parser.add_argument("--ghn-hidden", type=int, default=16)
     parser.add_argument("--code-dim", type=int, default=None, help="decoder code size (default 8 * ghn-hidden)")
     parser.add_argument("--head-hidden", type=int, default=None, help="decoder head width (default 4 * ghn-hidden)")
+    parser.add_argument("--latent-shape", type=int, nargs=3, default=None, help="e.g. 16 4 4 (default: the module's)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--decode-batch", type=int, default=256)
     parser.add_argument("--functional-weight", type=float, default=0.0)
@@ -79,6 +105,7 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     module = VAEModule.from_spec(
         spec,
         ghn_hidden=ns.ghn_hidden,
+        **({"latent_shape": tuple(ns.latent_shape)} if ns.latent_shape else {}),
         code_dim=ns.code_dim,
         head_hidden=ns.head_hidden,
         normalize=True,
@@ -104,6 +131,8 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
 
     module.train()
     train_times = _timed(train_step, ns.repeats)
+    with _patch_by_convolution():
+        conv_times = _timed(train_step, ns.repeats)
 
     z = torch.randn(ns.decode_batch, *module.latent_shape)
     module.eval()
@@ -134,6 +163,8 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
         f"train step (batch {b}): median {train_s:.4f} s, min {min(train_times):.4f} s over {ns.repeats}; "
         f"decode (batch {ns.decode_batch}): median {statistics.median(decode_times):.4f} s"
     )
+    conv_s = statistics.median(conv_times)
+    print(f"train step with the patch layer as a convolution: median {conv_s:.4f} s (x{conv_s / train_s:.2f} the default)")
     ref = RESEARCH_CODE.get(ns.spec)
     if ref is not None:
         print(

@@ -170,6 +170,9 @@ def test_the_run_folder_holds_the_checkpoints_and_logs(tiny_archive, tmp_path, m
     [rollout] = [cb for cb in trainer.callbacks if isinstance(cb, RolloutEvaluation)]
     best, latest = [cb for cb in trainer.callbacks if isinstance(cb, ModelCheckpoint)]
     assert rollout.every_n_epochs == 3
+    # Validation runs only on those epochs too: with val_fraction 0 it is a pass over the whole archive, a quarter
+    # of a 1000-step recipe's time when it ran every epoch.
+    assert trainer.check_val_every_n_epoch == 3
     for cb in (best, latest):
         assert Path(cb.dirpath) == tmp_path / "runs" / "x" / "vae" / "checkpoints"
         assert cb._every_n_epochs == 3  # at the rollout cadence: the monitored metric exists on those epochs

@@ -9,6 +9,7 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from lightning_pdiff.archive import Archive, PolicySpec, save_archive
 from lightning_pdiff.data import PolicyDataModule
@@ -16,7 +17,7 @@ from lightning_pdiff.models.compression import compression_ratio, count_paramete
 from lightning_pdiff.models.protocols import PolicySource
 from lightning_pdiff.models.vae import PolicyVAE, VAELoss, VAEModule
 from lightning_pdiff.models.vae.loss import policy_actions, sample_states
-from lightning_pdiff.models.vae.torch_model import obs_log_std
+from lightning_pdiff.models.vae.torch_model import MatrixEncoder, obs_log_std
 from lightning_pdiff.testing.fixtures import make_archive
 
 TINY = PolicySpec(obs_dim=5, action_dim=2, hidden_sizes=(16, 16))
@@ -112,6 +113,23 @@ def test_architecture_is_generic_over_specs():
         params, obs_mean, obs_var = vae.decode(torch.randn(5, 2, 4, 4))
         assert params.shape == (5, spec.num_params) and obs_mean.shape == (5, spec.obs_dim)
         assert vae.encode(params, obs_mean, obs_var)[0].shape == (5, 2, 4, 4)
+
+
+@pytest.mark.parametrize("shape", [(128, 17), (128, 128), (6, 128), (37, 21)])
+def test_the_encoders_patch_gemm_is_its_patch_convolution(shape):
+    """The matrix encoder cuts each matrix into patches and multiplies: the same outputs and gradients as the
+    strided convolution of its weights over the zero-padded matrix (37 x 21 needs padding on both sides)."""
+    torch.manual_seed(0)
+    enc = MatrixEncoder(shape, 64, channels=8)
+    w = torch.randn(5, *shape, requires_grad=True)
+    by_conv = F.conv2d(F.pad(w.unsqueeze(1), enc.pad), enc.patch.weight, enc.patch.bias, stride=enc.patch.stride)
+    by_gemm = enc.patchify(w)
+    torch.testing.assert_close(by_gemm, by_conv, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(by_conv)
+    grads_conv = torch.autograd.grad(by_conv, (w, enc.patch.weight, enc.patch.bias), g)
+    grads_gemm = torch.autograd.grad(by_gemm, (w, enc.patch.weight, enc.patch.bias), g)
+    for a, b in zip(grads_gemm, grads_conv):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("normalize", [True, False])

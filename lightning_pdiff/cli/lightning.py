@@ -12,8 +12,11 @@ defaults are :data:`CALLBACK_DEFAULTS`):
 - ``checkpoint``: the best epoch by a rollout metric (``checkpoint.monitor`` / ``checkpoint.mode``);
 - ``last_checkpoint``: the latest epoch, also as ``last.ckpt`` (``--ckpt_path last`` resumes from it).
 
-Both checkpoints are written at the rollout cadence into ``<trainer.default_root_dir>/checkpoints``, and the
-TensorBoard logs go to ``<trainer.default_root_dir>/version_N``: a config names its run folder once
+Validation runs, and both checkpoints are written, at the rollout cadence (the rollouts run at the end of a
+validation, and the monitored metrics exist only then); validation every epoch was a quarter of the 1000-step
+recipe's training time, since with ``val_fraction: 0`` it is a pass over the whole archive. The checkpoints go
+into ``<trainer.default_root_dir>/checkpoints``, and the TensorBoard logs to ``<trainer.default_root_dir>/version_N``
+(training losses every ``log_every_n_steps`` steps): a config names its run folder once
 (``trainer.default_root_dir``) and the rollout cadence once (``rollout.every_n_epochs``). These derived values
 are links, which ``--print_config`` does not print (jsonargparse omits link targets) and which cannot be set
 on their own. ``trainer.callbacks`` (default: a LearningRateMonitor) holds anything else.
@@ -118,6 +121,7 @@ class PdiffCLI(LightningCLI):
             parser.add_lightning_class_args(cls, key)
             defaults.update({f"{key}.{k}": v for k, v in values.items()})
         parser.set_defaults(defaults)
+        parser.link_arguments("rollout.every_n_epochs", "trainer.check_val_every_n_epoch")
         for key in ("checkpoint", "last_checkpoint"):
             parser.link_arguments("rollout.every_n_epochs", f"{key}.every_n_epochs")
             parser.link_arguments("trainer.default_root_dir", f"{key}.dirpath", compute_fn=checkpoint_dir)
