@@ -7,8 +7,10 @@ checkpoint, then times, at paper sizes (UNet base 64, (1, 2, 4), 600 cosine step
   measure conditioning and with text conditioning (a random encoder of Flan-T5-Small's shape and the byte
   tokenizer, or ``--text-encoder DIR`` for a real local one), fine-tuned end to end;
 * the bare UNet step (loss, backward, fused AdamW) for comparison with the research code's UNet alone, and at
-  larger batches (``--batch-sizes``): on one thread of a 2-core AMD EPYC the recipe's UNet (16x4x4 latents) cost
-  1.62 ms per latent at batch 32, 0.94 at 128 and 0.85 at 256;
+  larger batches (``--batch-sizes``): on one thread of a 2-core AMD EPYC, batch 128 gave 1.86x and batch 256 2.50x
+  the latents per CPU second of batch 32 here (4x4x4 latents); the 1000-step recipe's own UNet (16x4x4 latents,
+  timed from its checkpoint) cost 1.62 ms per latent at batch 32, 0.94 at 128 and 0.85 at 256, which is why
+  ``conf/walker2d_1000/ldm.yaml`` trains at 128;
 * sampling 50 latents with 100 DDIM steps (eta 0), without guidance and with guidance (two passes per step),
   through the sampling path (:class:`~lightning_pdiff.models.ldm.sampling.SamplingUNet`), and once through the
   module's forward at every step (the reference path, ``fast=False``) for comparison.
