@@ -6,9 +6,9 @@
 # (reports/walker2d_1000/vae_action100_e250_s012, 2-core AMD EPYC): coverage ratio 0.926 +- 0.008, QD ratio
 # 0.930 +- 0.008, reward ratio 1.012, against a noise floor of 1.007 / 1.008 (100 epochs, seed 0: 0.909 / 0.911).
 # The checkpoint kept as best is the one with the lowest val/action_rel_error.
-#   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, 27 min on one core
-#   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 10 min
-#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 25-29 min
+#   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, about 22 min on one core
+#   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 7.7 min
+#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 17 min
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
@@ -30,7 +30,7 @@ trainer:
   gradient_clip_val: 1.0
   default_root_dir: runs/walker2d_1000/vae_action100
 rollout:
-  every_n_epochs: 25
+  every_n_epochs: 50
 checkpoint:
   monitor: val/action_rel_error
   mode: min
