@@ -11,9 +11,9 @@ The last line printed is ``train_step_s=<median> decode_per_s=<rate>``.
 The research code's design, measured on a 2-core machine of this kind (torch 2.13, 2 threads, batch 32, GHN16):
 train step 0.79 s (walker2d) and 2.08 s (humanoid); decode 481 and 155 policies/s at batch 256.
 
-The train step is also timed with the encoder's patch layer run as the strided convolution it is equivalent to
-(``conv patch``), beside the default (``MatrixEncoder.patchify``: patches cut out and multiplied in one GEMM,
-channels-last output), and the ratio printed. The 1000-step recipe's model (``--ghn-hidden 32 --latent-shape 16 4
+The train step is also timed with the encoder's patch layer run as the strided convolution it is equivalent to,
+beside the default (``MatrixEncoder.patchify``: patches cut out and multiplied in one GEMM, channels-last output),
+and the ratio printed. The 1000-step recipe's model (``--ghn-hidden 32 --latent-shape 16 4
 4``, one thread) on a 2-core AMD EPYC: 0.096 s with the convolution, 0.065 s with the GEMM.
 
 Where the time went there, and what this design does instead: every weight matrix was predicted at the largest

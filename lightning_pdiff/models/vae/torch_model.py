@@ -221,8 +221,8 @@ class MatrixEncoder(nn.Module):
 
         Kernel = stride, so each output cell is a dot product with one disjoint patch: cutting the matrix into
         patches and multiplying by ``self.patch``'s weights gives the convolution's result (to float rounding) at
-        a quarter of its CPU time with its backward (4 ms of a 16 ms step for a 128 x 128 matrix, batch 32). The
-        result is laid out channels-last, which the 3x3 convolutions after it also run faster on.
+        a quarter of its CPU time with its backward (2.4 against 9.4 ms for a 128 x 128 matrix, batch 32, one
+        thread). The result is laid out channels-last, which the 3x3 convolutions after it also run faster on.
         """
         x = F.pad(w, self.pad) if any(self.pad) else w
         b, rows, cols = x.shape
