@@ -16,6 +16,11 @@ beside the default (``MatrixEncoder.patchify``: patches cut out and multiplied i
 and the ratio printed. The 1000-step recipe's model (``--ghn-hidden 32 --latent-shape 16 4
 4``, one thread) on a 2-core AMD EPYC: 0.096 s with the convolution, 0.065 s with the GEMM.
 
+``--compile`` also times the step with the loss (encoder, decoder, both losses) under ``torch.compile`` (inductor).
+It does not pay on the CPU: ``--threads 1 --ghn-hidden 32 --latent-shape 16 4 4 --compile`` gave 0.0725 s against
+0.0710 eager (x0.98; 2-core AMD EPYC, torch 2.13.0+cpu, the other core busy), after 139 s compiling on a cold
+inductor cache; the step is a few large GEMMs already, with little for fusion to save.
+
 Where the time went there, and what this design does instead: every weight matrix was predicted at the largest
 size and cut down (here each tile of rows has an exactly sized dictionary, so each decoder weight is used once per
 policy and nothing is thrown away); new policy modules were built on every decode (here decoding is a few batched
@@ -90,6 +95,9 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--compile", action="store_true", help="also time the step with the loss under torch.compile (minutes to compile)"
+    )
     ns = parser.parse_args(args)
 
     import torch
@@ -123,16 +131,28 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     }
     optimizer = module.configure_optimizers()
 
-    def train_step() -> None:
-        optimizer.zero_grad(set_to_none=True)
-        module.compute_losses(batch).loss.backward()
-        torch.nn.utils.clip_grad_norm_(module.parameters(), 1.0)
-        optimizer.step()
+    def loss(batch: dict[str, Any]) -> Any:
+        return module.compute_losses(batch).loss
+
+    def step_with(loss_fn: Callable[[dict[str, Any]], Any]) -> Callable[[], None]:
+        def train_step() -> None:
+            optimizer.zero_grad(set_to_none=True)
+            loss_fn(batch).backward()
+            torch.nn.utils.clip_grad_norm_(module.parameters(), 1.0)
+            optimizer.step()
+
+        return train_step
 
     module.train()
-    train_times = _timed(train_step, ns.repeats)
+    train_times = _timed(step_with(loss), ns.repeats)
     with _patch_by_convolution():
-        conv_times = _timed(train_step, ns.repeats)
+        conv_times = _timed(step_with(loss), ns.repeats)
+    if ns.compile:
+        compiled = step_with(torch.compile(loss))
+        t0 = time.perf_counter()
+        compiled()  # the first call compiles
+        compile_s = time.perf_counter() - t0
+        compiled_times = _timed(compiled, ns.repeats)
 
     z = torch.randn(ns.decode_batch, *module.latent_shape)
     module.eval()
@@ -165,6 +185,12 @@ def main(args: Sequence[str] | None = None) -> tuple[float, float]:
     )
     conv_s = statistics.median(conv_times)
     print(f"train step with the patch layer as a convolution: median {conv_s:.4f} s (x{conv_s / train_s:.2f} the default)")
+    if ns.compile:
+        comp_s = statistics.median(compiled_times)
+        print(
+            f"train step with the loss under torch.compile: median {comp_s:.4f} s (x{train_s / comp_s:.2f} the "
+            f"default's speed), after {compile_s:.0f} s compiling"
+        )
     ref = RESEARCH_CODE.get(ns.spec)
     if ref is not None:
         print(

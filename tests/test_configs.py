@@ -69,7 +69,9 @@ def test_the_shipped_tree_is_complete():
         "quickstart/vae.yaml", "quickstart/ldm.yaml",
         "walker2d_1000/vae.yaml", "walker2d_1000/vae_action.yaml", "walker2d_1000/vae_action100.yaml",  # 3 stages
         "walker2d_1000/ldm.yaml", "walker2d_1000/ldm_text.yaml",
-    } | {f"paper/{e}/{k}.yaml" for e in ENVS for k in ("vae", "ldm")}  # the paper's settings and networks
+    } | {f"ant_1000/{k}.yaml" for k in ("vae", "vae_action", "vae_action100", "ldm")} | {
+        f"paper/{e}/{k}.yaml" for e in ENVS for k in ("vae", "ldm")  # the paper's settings and networks
+    }
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
 
 
@@ -132,20 +134,35 @@ def test_config_parses_without_instantiating(config: Path, preset: Path | None, 
         assert vae.endswith("last.ckpt") and not Path(vae).exists()
 
 
-def test_walker2d_1000_keeps_the_paths_its_runs_use(tmp_path, monkeypatch):
+@pytest.mark.parametrize("recipe", ["walker2d_1000", "ant_1000"])
+def test_the_1000_step_recipes_keep_the_paths_their_runs_use(recipe, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    for kind in ("vae", "vae_action", "vae_action100", "ldm", "ldm_text"):
-        cfg = printed("--config", str(CONF / "walker2d_1000" / f"{kind}.yaml"))
-        assert cfg["trainer"]["default_root_dir"] == f"runs/walker2d_1000/{kind}"  # -> .../checkpoints/last.ckpt
+    kinds = [p.stem for p in sorted((CONF / recipe).glob("*.yaml"))]
+    assert {"vae", "vae_action", "vae_action100", "ldm"} <= set(kinds)
+    for kind in kinds:
+        cfg = printed("--config", str(CONF / recipe / f"{kind}.yaml"))
+        assert cfg["trainer"]["default_root_dir"] == f"runs/{recipe}/{kind}"  # -> .../checkpoints/last.ckpt
         args = cfg["model"]["init_args"]
         previous = {"vae_action": "vae", "vae_action100": "vae_action"}
         if kind in previous:  # stages 2 and 3 start from the stage before, with the action loss
-            assert args["init_weights"] == f"runs/walker2d_1000/{previous[kind]}/checkpoints/last.ckpt"
+            assert args["init_weights"] == f"runs/{recipe}/{previous[kind]}/checkpoints/last.ckpt"
             assert args["functional_weight"] > 0 and args["latent_shape"] == [16, 4, 4]
         elif kind.startswith("ldm"):  # the LDMs encode with stage 3's VAE
-            assert args["vae_checkpoint"] == "runs/walker2d_1000/vae_action100/checkpoints/last.ckpt"
+            assert args["vae_checkpoint"] == f"runs/{recipe}/vae_action100/checkpoints/last.ckpt"
         if kind.startswith("vae"):
             assert cfg["checkpoint"]["monitor"] == "val/action_rel_error" and cfg["checkpoint"]["mode"] == "min"
+
+
+@pytest.mark.parametrize("kind", ["vae", "vae_action", "vae_action100", "ldm"])
+def test_ant_1000_is_the_walker2d_1000_recipe(kind, tmp_path, monkeypatch):
+    """Every setting of conf/ant_1000/ is walker2d_1000's: only the archive and the run folders differ."""
+    monkeypatch.chdir(tmp_path)
+    walker = printed("--config", str(CONF / "walker2d_1000" / f"{kind}.yaml"))
+    ant = printed("--config", str(CONF / "ant_1000" / f"{kind}.yaml"))
+    assert ant["data"]["init_args"]["archive_path"] == "runs/archives/ant_cma_10x4_t1000.safetensors"
+    text = yaml.safe_dump(ant).replace("runs/archives/ant_cma_10x4_t1000.safetensors",
+                                       "data/walker2d_cma_50x50_t1000.safetensors")
+    assert yaml.safe_load(text.replace("runs/ant_1000/", "runs/walker2d_1000/")) == walker
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,12 @@
 # walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites): the measured LDM recipe of
 # conf/walker2d/ldm.yaml (Fourier measure features, condition embedding, clean-latent prediction, cosine decay,
 # DPM-Solver++ in 5 steps) on stage 3's VAE (conf/walker2d_1000/vae_action100.yaml), at batch 128 with the learning
-# rate doubled: 1000 epochs of 10 steps (10,000 optimiser steps), rollouts every 250 epochs, 25 min on one core.
-# A UNet step costs 0.94 ms per latent at batch 128 against 1.62 at 32 (benchmarks/ldm.py). Measured (10 episodes,
-# seed 0, noise floor 1.002; README "A 1000-step archive"): coverage ratio 0.931, QD ratio 0.932, where batch 32
-# (lr 1e-3, 39,000 steps, 44-51 min) gave 0.926 / 0.933 on the same VAE. `--data.init_args.batch_size 32
-# --model.init_args.lr 1.0e-3` is that run. Latent recall (`pdiff evaluate latents`): 1.000, the sampled latent a
-# median 0.054 of the nearest-neighbour gap from its elite's own (batch 32: 0.053).
+# rate doubled: 500 epochs of 10 steps (5,000 optimiser steps), rollouts every 250 epochs, 14 min on one core.
+# A UNet step costs 0.94 ms per latent at batch 128 against 1.62 at 32 (benchmarks/ldm.py). Measured on the same VAE
+# (10 episodes, seed 0, noise floor 1.002; README "A 1000-step archive"): coverage ratio 0.940, QD ratio 0.943 at
+# 500 epochs (reports/walker2d_1000/ldm_e500_s0); 1000 epochs (25 min) gave 0.931 / 0.932, and batch 32 (lr 1e-3,
+# 39,000 steps, 44-51 min) 0.926 / 0.933. Latent recall (`pdiff evaluate latents`): 1.000 for all three, the
+# sampled latent a median 0.157 of the nearest-neighbour gap from its elite's own at 500 epochs (1000: 0.054).
 #   pdiff fit --config conf/walker2d_1000/ldm.yaml
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
@@ -25,7 +25,7 @@ data:
     val_fraction: 0.0
     batch_size: 128
 trainer:
-  max_epochs: 1000
+  max_epochs: 500
   default_root_dir: runs/walker2d_1000/ldm
 rollout:
   every_n_epochs: 250
