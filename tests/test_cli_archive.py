@@ -22,6 +22,30 @@ def test_info_json(archive_files, capsys, small_archive):
     assert info["sha256"] == hashlib.sha256(archive_files["native"].read_bytes()).hexdigest()
 
 
+def test_the_content_checksum_is_the_elites_not_the_files_timings(small_archive, tmp_path, capsys):
+    """A regenerated archive's file differs in the generator's wall-clock history; its content checksum does not."""
+    import dataclasses
+
+    from lightning_pdiff.archive import save_archive
+
+    exact = dataclasses.replace(small_archive, params=small_archive.params.astype(np.float16).astype(np.float32))
+    first = save_archive(dataclasses.replace(exact, metadata={"history": [{"elapsed_s": 107.8}]}), tmp_path / "a.safetensors")
+    again = save_archive(dataclasses.replace(exact, metadata={"history": [{"elapsed_s": 111.2}]}), tmp_path / "b.safetensors",
+                         param_dtype="float16")
+    params = exact.params.copy()
+    params[7, 123] = np.float32(params[7, 123] + 1.0)
+    changed = save_archive(dataclasses.replace(exact, params=params), tmp_path / "c.safetensors")
+    infos = []
+    for path in (first, again, changed):
+        assert main(["archive", "info", str(path), "--json"]) == 0
+        infos.append(json.loads(capsys.readouterr().out))
+    assert infos[0]["sha256"] != infos[1]["sha256"]  # the files differ (timings, storage dtype) ...
+    assert infos[0]["content_sha256"] == infos[1]["content_sha256"]  # ... what they hold does not
+    assert infos[2]["content_sha256"] != infos[0]["content_sha256"]  # one parameter of one elite changes it
+    assert main(["archive", "info", str(first)]) == 0
+    assert f"content       {infos[0]['content_sha256']}" in capsys.readouterr().out
+
+
 def test_info_text(archive_files, capsys):
     assert main(["archive", "info", str(archive_files["ppga"]), "--trust-pickle", "--env", "walker2d",
                  "--grid-dims", "10", "10"]) == 0

@@ -235,6 +235,33 @@ class Archive:
         arrays = [self.params, self.measures, self.objectives, self.obs_mean, self.obs_var, self.traj_lengths]
         return int(sum(a.size * a.itemsize for a in arrays if a is not None))
 
+    def content_sha256(self, rows: int = 4096) -> str:
+        """SHA-256 (hex) of what the archive holds: its layout, grid and env, and every per-elite array and label.
+
+        Unlike the file's own checksum it leaves out ``metadata`` (the generator's wall-clock history, the
+        platform), so a bit-exact regeneration of an archive gives the same value. Parameters are hashed as loaded
+        (float32), so float16 and float32 files of the same values agree too.
+        """
+        import hashlib
+        import json
+
+        h = hashlib.sha256()
+        layout = {"spec": self.spec.to_dict(), "grid": self.grid.to_dict(), "env": self.env.to_dict() if self.env else None,
+                  "labels": self.labels}
+        h.update(json.dumps(layout, sort_keys=True).encode())
+        arrays = {"params": self.params, "measures": self.measures, "objectives": self.objectives,
+                  "obs_mean": self.obs_mean, "obs_var": self.obs_var, "traj_lengths": self.traj_lengths,
+                  **{f"extras/{k}": v for k, v in self.extras.items()}}
+        for name in sorted(arrays):
+            a = arrays[name]
+            if a is None:
+                continue
+            a = np.asarray(a)
+            h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+            for start in range(0, max(len(a), 1), rows):  # in row blocks: params may be a memory map
+                h.update(np.ascontiguousarray(a[start:start + rows]).tobytes())
+        return h.hexdigest()
+
     def cell_indices(self) -> np.ndarray:
         """``(N,)`` grid cell of each elite."""
         return self.grid.cell_index(self.measures)

@@ -20,6 +20,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     summary = archive.summary()
     summary["file_bytes"] = Path(args.path).stat().st_size
     summary["sha256"] = file_sha256(args.path)
+    summary["content_sha256"] = archive.content_sha256()
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -38,14 +39,17 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"env           {env['name']} / {env['backend']} / {env['episode_length']} steps" if env else "env           unknown",
         f"labels        {'yes' if summary['has_labels'] else 'no'}",
         f"size          {summary['file_bytes']:,} bytes on disk, {summary['array_bytes']:,} bytes as float32",
-        f"sha256        {summary['sha256']}",
+        f"sha256        {summary['sha256']} (the file; it also records the generator's timings)",
+        f"content       {summary['content_sha256']} (SHA-256 of the elites, measures, objectives and normalisers:"
+        " equal for a bit-exact regeneration)",
     ]
     print("\n".join(lines))
     return 0
 
 
 def file_sha256(path: str | Path, block: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes (hex): what an archive that is not shipped is checked against once regenerated."""
+    """SHA-256 of a file's bytes (hex). An archive file also holds the generator's wall-clock history, so a regenerated
+    archive is checked with :meth:`Archive.content_sha256` instead."""
     import hashlib
 
     h = hashlib.sha256()
