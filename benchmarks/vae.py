@@ -18,8 +18,8 @@ and the ratio printed. The 1000-step recipe's model (``--ghn-hidden 32 --latent-
 
 ``--compile`` also times the step with the loss (encoder, decoder, both losses) under ``torch.compile`` (inductor).
 It does not pay on the CPU: ``--threads 1 --ghn-hidden 32 --latent-shape 16 4 4 --compile`` gave 0.0725 s against
-0.0710 eager (x0.98; 2-core AMD EPYC, torch 2.13.0+cpu, the other core busy), after 139 s compiling on a cold
-inductor cache; the step is a few large GEMMs already, with little for fusion to save.
+0.0710 eager (x0.98; 2-core AMD EPYC, torch 2.13.0+cpu, the other core busy), after 13 s compiling (139 s the
+first time, on a cold inductor cache); the step is a few large GEMMs already, with little for fusion to save.
 
 Where the time went there, and what this design does instead: every weight matrix was predicted at the largest
 size and cut down (here each tile of rows has an exactly sized dictionary, so each decoder weight is used once per
