@@ -208,6 +208,22 @@ def test_killed_fit_resumes_from_its_last_checkpoint(tmp_path, archive_path):
     assert len(ea.Scalars("rollout/reward_ratio")) == 1
 
 
+def test_the_last_checkpoint_holds_the_final_epoch_off_the_rollout_cadence(tmp_path, archive_path):
+    """3 epochs at a rollout (and checkpoint) cadence of 2: last.ckpt is the third epoch, not the second, and
+    ``--ckpt_path last`` goes on from there."""
+    checkpoints = tmp_path / RUN / "checkpoints"
+    pdiff(tmp_path, _command("fit", archive_path, "--trainer.max_epochs=3", "--rollout.every_n_epochs=2"))
+    assert checkpoint_position(checkpoints / "last.ckpt")[1] == 3 * STEPS_PER_EPOCH
+    assert [p.name for p in checkpoints.glob("latest-*.ckpt")] == ["latest-epoch0002.ckpt"]
+    run = next((tmp_path / RUN).glob("version_*"))
+    assert len(events(run).Scalars("rollout/reward_ratio")) == 1  # after epoch 2 only: the cadence is unchanged
+
+    out = pdiff(tmp_path, _command("fit", archive_path, "--trainer.max_epochs=4", "--rollout.every_n_epochs=2",
+                                   "--ckpt_path=last"), "resumed.log")
+    assert f"Restoring states from the checkpoint path at {checkpoints / 'last.ckpt'}" in out
+    assert checkpoint_position(checkpoints / "last.ckpt")[1] == 4 * STEPS_PER_EPOCH
+
+
 def test_resume_restores_the_checkpoint_with_weights_only(tmp_path, fitted, archive_path):
     """``--ckpt_path last`` is read with ``torch.load(weights_only=True)``: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD, which
     turns off every load that leaves ``weights_only`` unset (and warns), changes nothing."""

@@ -262,3 +262,35 @@ def test_early_stop_gives_the_full_length_results(spec: PolicySpec, policies: tu
     np.testing.assert_allclose(b.episode_measures, a.episode_measures, atol=1e-7)
     np.testing.assert_allclose(b.obs_sum, a.obs_sum, rtol=1e-6)
     np.testing.assert_allclose(b.forward_distance, a.forward_distance, rtol=1e-5, atol=1e-6)
+
+
+DEVICES_CODE = """
+import numpy as np, torch
+from lightning_pdiff.archive.spec import PolicySpec
+from lightning_pdiff.evaluation.evaluator import Evaluator, use_host_devices
+assert len(use_host_devices(2)) == 2
+spec = PolicySpec(17, 6)
+torch.manual_seed(0)
+params = torch.stack([torch.cat([p.detach().flatten() for p in spec.build_actor().parameters()]) for _ in range(5)])
+two = Evaluator("walker2d", spec, num_policies=5, num_episodes=2, episode_length=60, devices=2)
+one = Evaluator("walker2d", spec, num_policies=5, num_episodes=2, episode_length=60, chunk_size=3)
+assert two.chunk_size == 3, two.chunk_size  # ceil(5 / 2): one chunk per device, the second padded
+a, b = two.evaluate(params, None, None, seed=4), one.evaluate(params, None, None, seed=4)
+for name in ("episode_returns", "episode_measures", "episode_lengths", "obs_sum"):
+    np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+assert len(set(a.objectives.tolist())) == 5  # five different policies, none lost to padding
+"""
+
+
+def test_two_host_devices_give_the_single_device_results_at_their_chunk_size() -> None:
+    """In a fresh process with two CPU devices: a batch spread over both is, bit for bit, one device's result
+    at the same chunk size."""
+    subprocess.run([sys.executable, "-c", DEVICES_CODE], check=True, timeout=600)
+
+
+def test_devices_beyond_what_jax_started_with_are_refused(spec: PolicySpec) -> None:
+    """This process's JAX is already running on one CPU device: asking for two says how to get them."""
+    if len(jax.devices()) > 1:
+        pytest.skip("this process has several devices")
+    with pytest.raises(RuntimeError, match="xla_force_host_platform_device_count=2"):
+        Evaluator(ENV, spec, num_policies=B, num_episodes=E, episode_length=T, devices=2)

@@ -167,3 +167,22 @@ def test_the_progress_bar_names_the_algorithm(tmp_path, monkeypatch, capsys, alg
     gen.run()
     err = capsys.readouterr().err
     assert f"{name}: 100%" in err and ("MAP-Elites" in err) == (algorithm == "iso_line")
+
+
+def test_two_devices_from_the_command_line_and_no_resume_with_one(tmp_path):
+    """``pdiff archive generate --devices 2`` in a fresh process spreads each batch over two CPU devices and
+    records it; the run cannot be resumed with one device (its numbers would differ), and says so in one line."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "two.safetensors"
+    command = [sys.executable, "-m", "lightning_pdiff.cli.main", "archive", "generate", "--env", "walker2d",
+               "--grid", "10", "10", "--iterations", "2", "--batch-size", "8", "--episodes", "2",
+               "--episode-length", "100", "--algorithm", "iso_line", "--checkpoint-every", "1", "--out", str(out)]
+    subprocess.run([*command, "--devices", "2"], check=True, capture_output=True, timeout=600)
+    archive = load_archive(out)
+    assert archive.metadata["generator_config"]["devices"] == 2 and len(archive) > 0
+    again = subprocess.run([*command, "--iterations", "3", "--resume"], capture_output=True, text=True, timeout=600)
+    assert again.returncode == 2 and "Traceback" not in again.stderr
+    assert "devices: 2 in the checkpoint" in again.stderr
+    assert load_archive(out).metadata["generator_config"]["devices"] == 2  # not replaced

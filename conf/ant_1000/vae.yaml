@@ -1,7 +1,7 @@
 # ant, 1000-step archive (runs/archives/ant_cma_10x4_t1000.safetensors: 2,043 elites, 10^4 grid), stage 1 of
 # the walker2d 1000-step recipe (conf/walker2d_1000/vae.yaml, the same settings; only the archive and the run folders
 # differ, tests/test_configs.py holds them equal): the parameter loss, a 16x4x4 latent, 300 epochs (64 steps each),
-# rollouts every 50 epochs.
+# rollouts every 100 epochs.
 #   pdiff fit --config conf/ant_1000/vae.yaml && pdiff fit --config conf/ant_1000/vae_action.yaml \
 #       && pdiff fit --config conf/ant_1000/vae_action100.yaml && pdiff fit --config conf/ant_1000/ldm.yaml
 # The archive is not shipped (about 85 MB); make it first (about 62 min on one core; README "Table 2" has its SHA-256):
@@ -25,7 +25,7 @@ trainer:
   gradient_clip_val: 1.0
   default_root_dir: runs/ant_1000/vae
 rollout:
-  every_n_epochs: 50
+  every_n_epochs: 100
 checkpoint:                  # the best epoch by the whole archive's action error (conf/walker2d_1000/vae.yaml: why)
   monitor: val/action_rel_error
   mode: min

@@ -1,6 +1,6 @@
 # walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites), stage 1 of the measured
 # VAE recipe: the parameter loss, a 16x4x4 latent (256 numbers per policy; 4x4x4 reached coverage ratio 0.695,
-# this 0.715), 300 epochs (39 steps each: 11,700 optimiser steps), rollouts every 50 epochs. Stage 2,
+# this 0.715), 300 epochs (39 steps each: 11,700 optimiser steps), rollouts every 100 epochs. Stage 2,
 # conf/walker2d_1000/vae_action.yaml, fine-tunes it with the action loss (coverage ratio 0.755 -> 0.854 at 2 episodes).
 # 200 epochs save 7 min but cost the chain: stage 3's action error 0.092 -> 0.103, coverage ratio 0.923 -> 0.902
 # (10 episodes, seed 0, reports/walker2d_1000/recipe31_vae_s0).
@@ -27,7 +27,7 @@ trainer:
   gradient_clip_val: 1.0
   default_root_dir: runs/walker2d_1000/vae
 rollout:
-  every_n_epochs: 50
+  every_n_epochs: 100
 checkpoint:                  # the best epoch by the whole archive's action error (see above)
   monitor: val/action_rel_error
   mode: min

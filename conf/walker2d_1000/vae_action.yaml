@@ -27,7 +27,7 @@ trainer:
   gradient_clip_val: 1.0
   default_root_dir: runs/walker2d_1000/vae_action
 rollout:
-  every_n_epochs: 50
+  every_n_epochs: 100
 checkpoint:
   monitor: val/action_rel_error
   mode: min

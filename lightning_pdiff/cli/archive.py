@@ -93,6 +93,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         threshold_min=args.threshold_min,
         survivors_only=args.survivors_only,
         checkpoint_every=args.checkpoint_every,
+        devices=args.devices,
     )
     gen = ArchiveGenerator(config, args.out, resume=args.resume, overwrite=args.overwrite)
     if gen.checkpointed is not None:
@@ -204,6 +205,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--survivors-only", action="store_true",
                      help="cma_mae: keep as elites only candidates alive at the end of every episode")
     gen.add_argument("--checkpoint-every", type=int, default=25, help="iterations between checkpoints")
+    gen.add_argument("--devices", type=int, default=1,
+                     help="CPU devices (cores) to spread each batch over, e.g. 2 on a 2-core machine (the batch "
+                          "then runs in BATCH/DEVICES chunks: numbers differ in the last bits from --devices 1)")
     gen.add_argument("--out", required=True)
     gen.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
     gen.add_argument("--overwrite", action="store_true")

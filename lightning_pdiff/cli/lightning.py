@@ -10,7 +10,8 @@ defaults are :data:`CALLBACK_DEFAULTS`):
 - ``rollout``: :class:`lightning_pdiff.callbacks.RolloutEvaluation` (the CVT subset rolled out every
   ``rollout.every_n_epochs`` epochs);
 - ``checkpoint``: the best epoch by a rollout metric (``checkpoint.monitor`` / ``checkpoint.mode``);
-- ``last_checkpoint``: the latest epoch, also as ``last.ckpt`` (``--ckpt_path last`` resumes from it).
+- ``last_checkpoint``: the latest epoch, also as ``last.ckpt`` (``--ckpt_path last`` resumes from it), and the
+  final one when training ends between two rollouts (:class:`LatestCheckpoint`).
 
 Validation runs, and both checkpoints are written, at the rollout cadence (the rollouts run at the end of a
 validation, and the monitored metrics exist only then); validation every epoch was a quarter of the 1000-step
@@ -38,6 +39,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
@@ -55,6 +57,28 @@ DATA_LINKS = {
     "measure_dim": lambda dm: dm.measure_dim,
 }
 
+class LatestCheckpoint(ModelCheckpoint):
+    """The ``last_checkpoint`` callback: a ModelCheckpoint of the latest epoch that also saves when training ends
+    between two of its epochs. Saves follow the rollout cadence, so ``--trainer.max_epochs 260`` at a cadence of 50
+    would otherwise leave ``last.ckpt`` at epoch 250 and drop the last 10 epochs from the chain that reads it (a
+    plain ModelCheckpoint saves at the end of training only if it has never saved)."""
+
+    @property
+    def state_key(self) -> str:
+        # A plain ModelCheckpoint's key for the same settings: checkpoints written before this class still resume.
+        return "ModelCheckpoint" + super().state_key[len(type(self).__qualname__):]
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self._should_skip_saving_checkpoint(trainer):  # skips a step already saved, and non-fit runs
+            candidates = self._monitor_candidates(trainer)
+            # Past the final epoch the trainer's counter has moved on: name the file after the epoch trained last,
+            # as every other save does.
+            candidates["epoch"] = torch.tensor(max(trainer.current_epoch - 1, 0))
+            self._save_topk_checkpoint(trainer, candidates)
+            self._save_last_checkpoint(trainer, candidates)
+        super().on_train_end(trainer, pl_module)
+
+
 #: The forced callbacks: key -> (class, defaults). A config (or ``--rollout.num_episodes 50``) overrides any of them.
 CALLBACK_DEFAULTS: dict[str, tuple[type, dict[str, Any]]] = {
     "rollout": (RolloutEvaluation, {"every_n_epochs": 50, "n_regions": 50, "num_episodes": 10}),
@@ -64,7 +88,7 @@ CALLBACK_DEFAULTS: dict[str, tuple[type, dict[str, Any]]] = {
     }),
     # No monitor: keeps the most recent epoch. Lightning writes a callback's last.ckpt only when that callback saves,
     # so the monitored one above would make last.ckpt its best epoch.
-    "last_checkpoint": (ModelCheckpoint, {
+    "last_checkpoint": (LatestCheckpoint, {
         "monitor": None, "save_top_k": 1, "save_last": True, "auto_insert_metric_name": False,
         "filename": "latest-epoch{epoch:04d}",
     }),

@@ -17,6 +17,11 @@ more chaotic actors: up to 24 / 94 / 0.11, with 58 of 256 episodes ending at ano
 agreed bit for bit. Chaotic dynamics amplify last-bit differences; compare policies evaluated with the same chunk
 size, ideally in the same call. The chunk size depends only on ``num_policies``, ``num_episodes``, the env and
 the memory budget, so the same settings always give the same numbers.
+
+Several host devices (``devices=2``, :func:`use_host_devices`): the chunks are dispatched in turn to the CPU
+devices JAX was started with, each running the same compiled program on its own thread, so two cores roll out two
+chunks at once. The batch is then cut into chunks of ``ceil(num_policies / devices)``, and every result is the one
+a single device gives at that chunk size (``chunk_size=...``), bit for bit.
 """
 
 from __future__ import annotations
@@ -57,7 +62,7 @@ EARLY_STOP_BLOCK = 50
 _cache_lock = threading.Lock()
 _cache_configured = False
 _ENVS: dict[tuple[str, str, bool], LocomotionEnv] = {}
-_COMPILED: dict[_RolloutKey, Callable[..., Any]] = {}
+_COMPILED: dict[tuple[_RolloutKey, int], Callable[..., Any]] = {}
 
 
 def default_cache_dir() -> Path:
@@ -342,24 +347,50 @@ def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, epis
     return jax.vmap(one_policy)
 
 
-def _compiled_rollout(key: _RolloutKey) -> Callable[..., Any]:
-    """The AOT-compiled rollout for ``key`` (compiled on first request, then reused)."""
-    fn = _COMPILED.get(key)
+def use_host_devices(n: int) -> list[Any]:
+    """The first ``n`` JAX devices, asking JAX for ``n`` CPU devices (``jax_num_cpu_devices``) when it has fewer.
+
+    The CPU device count is fixed when JAX first runs something, so call this before any rollout or array.
+
+    Raises:
+        RuntimeError: JAX is already running with fewer than ``n`` devices.
+    """
+    if n < 1:
+        raise ValueError(f"devices must be at least 1, got {n}")
+    if jax.config.jax_num_cpu_devices < n:
+        try:
+            jax.config.update("jax_num_cpu_devices", n)
+        except RuntimeError:  # backends already started: whatever they have must do
+            pass
+    devices = jax.devices()
+    if len(devices) < n:
+        raise RuntimeError(
+            f"{n} devices asked for but JAX has {len(devices)} ({devices[0].platform}): on a CPU, start a new "
+            f"process and set the count before the first rollout (use_host_devices({n}), or "
+            f"XLA_FLAGS=--xla_force_host_platform_device_count={n})")
+    return devices[:n]
+
+
+def _compiled_rollout(key: _RolloutKey, device: int = 0) -> Callable[..., Any]:
+    """The AOT-compiled rollout for ``key`` on ``jax.devices()[device]`` (compiled on first request, then reused).
+    Device 0's program is compiled without a placement, as it always was (the same persistent-cache entry)."""
+    fn = _COMPILED.get((key, device))
     if fn is None:
         setup_compilation_cache()
         env = shared_env(key.env, key.backend, key.allow_contactless)
         rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic,
                                  key.stop_block, key.posture)
         b, o = key.chunk, key.spec.obs_dim
+        placed = {} if device == 0 else {"sharding": jax.sharding.SingleDeviceSharding(jax.devices()[device])}
         shapes = (
-            jax.ShapeDtypeStruct((b, key.spec.num_params), jnp.float32),
-            jax.ShapeDtypeStruct((b, o), jnp.float32),
-            jax.ShapeDtypeStruct((b, o), jnp.float32),
-            jax.ShapeDtypeStruct((b,), jnp.uint32),
+            jax.ShapeDtypeStruct((b, key.spec.num_params), jnp.float32, **placed),
+            jax.ShapeDtypeStruct((b, o), jnp.float32, **placed),
+            jax.ShapeDtypeStruct((b, o), jnp.float32, **placed),
+            jax.ShapeDtypeStruct((b,), jnp.uint32, **placed),
         )
         # Compiled ahead of time: a call with another shape fails loudly instead of silently retracing.
         fn = jax.jit(rollout).lower(*shapes).compile()
-        _COMPILED[key] = fn
+        _COMPILED[(key, device)] = fn
     return fn
 
 
@@ -431,9 +462,12 @@ class Evaluator:
             results are those of the full-length rollout (steps after ``done`` add nothing either way).
         posture: Also report each episode's mean torso height and pitch (:attr:`EvalResult.torso_height`,
             :attr:`EvalResult.torso_pitch`), e.g. for behaviour labels.
+        devices: JAX devices to spread the chunks over (:func:`use_host_devices`; the module docstring says what
+            it changes). Without ``chunk_size``, the chunk is chosen for ``ceil(num_policies / devices)``.
 
     Raises:
         ValueError: when the env's observation/action sizes differ from ``spec``, or the backend is refused.
+        RuntimeError: JAX has fewer than ``devices`` devices.
     """
 
     def __init__(
@@ -450,11 +484,16 @@ class Evaluator:
         allow_contactless: bool = False,
         early_stop: bool = True,
         posture: bool = False,
+        devices: int = 1,
     ) -> None:
         if num_policies <= 0 or num_episodes <= 0 or episode_length <= 0:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
         if not spec.has_logstd and not deterministic:
             raise ValueError("stochastic evaluation needs policies with actor_logstd")
+        if devices < 1:
+            raise ValueError(f"devices must be at least 1, got {devices}")
+        # Before the env: building one runs JAX, which fixes the CPU device count.
+        self.devices = len(use_host_devices(int(devices))) if devices > 1 else 1
         self.env = env_for_policies(env, backend, spec, allow_contactless)
         self.spec = spec
         self.num_episodes = int(num_episodes)
@@ -462,7 +501,8 @@ class Evaluator:
         self.deterministic = bool(deterministic)
         if chunk_size is None:
             chunk_size = choose_chunk(
-                num_policies, num_episodes, self.env.state_bytes, spec.num_params, memory_budget_mb
+                -(-num_policies // self.devices), num_episodes, self.env.state_bytes, spec.num_params,
+                memory_budget_mb
             )
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
@@ -477,7 +517,8 @@ class Evaluator:
 
     def compile(self) -> None:
         """Compile now (otherwise the first :meth:`evaluate` does)."""
-        _compiled_rollout(self._key)
+        for d in range(self.devices):
+            _compiled_rollout(self._key, d)
 
     def evaluate(
         self,
@@ -506,12 +547,14 @@ class Evaluator:
         mean = jnp.zeros((b, o)) if obs_mean is None else to_jax(obs_mean, "obs_mean", (b, o))
         var = jnp.ones((b, o)) if obs_var is None else to_jax(obs_var, "obs_var", (b, o))
         seeds = jnp.asarray(policy_seeds(seed, b))
-        fn = _compiled_rollout(self._key)
+        fns = [_compiled_rollout(self._key, d) for d in range(self.devices)]
+        devices = jax.devices()[: self.devices]
 
         c = self.chunk_size
         outs = []
-        # Dispatch every chunk before reading any back, so host-side slicing overlaps the rollouts.
-        for s in range(0, b, c):
+        # Dispatch every chunk before reading any back, so host-side slicing overlaps the rollouts (and, with
+        # several devices, the chunks run at once, one per device).
+        for i, s in enumerate(range(0, b, c)):
             n = min(c, b - s)
             parts = [flat[s : s + n], mean[s : s + n], var[s : s + n], seeds[s : s + n]]
             if n < c:
@@ -520,7 +563,10 @@ class Evaluator:
                 parts = [
                     jnp.concatenate([p, jnp.full((c - n, *p.shape[1:]), f, p.dtype)]) for p, f in zip(parts, fills)
                 ]
-            outs.append((n, fn(*parts)))
+            d = i % self.devices
+            if d:
+                parts = jax.device_put(parts, devices[d])
+            outs.append((n, fns[d](*parts)))
         host = {name: np.concatenate([np.asarray(out[name])[:n] for n, out in outs]) for name in outs[0][1]}
         return self._summarise(host)
 

@@ -89,12 +89,18 @@ class GeneratorConfig:
     #: is evaluated, so the stored parameters are exactly the ones whose objective and measures are stored
     #: (elites are fragile: a relative change of 5e-4, float16's precision, moves many out of their cell).
     param_dtype: Literal["float32", "float16"] = "float32"
+    #: Host (CPU) devices the rollouts are spread over, one core each (``Evaluator(devices=...)``). The batch is
+    #: then evaluated in ``batch_size / devices`` chunks, whose numbers differ in the last bits from one chunk of
+    #: ``batch_size``, so a run does not resume with another count.
+    devices: int = 1
 
     def __post_init__(self) -> None:
         if self.iterations < 1:
             raise ValueError(f"--iterations must be at least 1, got {self.iterations}")
         if self.batch_size < 1 or self.episodes < 1 or self.episode_length < 1:
             raise ValueError("--batch-size, --episodes and --episode-length must be positive")
+        if self.devices < 1:
+            raise ValueError(f"--devices must be at least 1, got {self.devices}")
         if self.survivors_only and self.algorithm != "cma_mae":
             raise ValueError("--survivors-only needs --algorithm cma_mae (Iso+LineDD mutates elites, and a young "
                              "archive has no survivors to mutate)")
@@ -117,6 +123,8 @@ class GeneratorConfig:
                 d.pop(k)
         if not self.survivors_only:
             d.pop("survivors_only")
+        if self.devices == 1:  # as before the setting existed: older checkpoints stay resumable
+            d.pop("devices")
         return d
 
 
@@ -220,7 +228,7 @@ class ArchiveGenerator:
         self.grid = GridSpec.unit(config.grid_dims)
         self.evaluator = Evaluator(
             config.env, self.spec, num_policies=config.batch_size, num_episodes=config.episodes,
-            episode_length=config.episode_length, backend=config.backend,
+            episode_length=config.episode_length, backend=config.backend, devices=config.devices,
         )
         self.obs_stats = RunningObsStats(self.spec.obs_dim)
         self.iteration = 0

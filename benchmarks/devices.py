@@ -1,0 +1,95 @@
+"""One generator batch on one CPU device against two: what ``pdiff archive generate --devices 2`` buys.
+
+The batch is the generator's (``--policies`` candidates x ``--episodes`` episodes of ``--episode-length`` steps,
+deterministic, early stop on, random PPGA-shaped actors). Three evaluators roll it out in one process, called in
+turn after a warm-up each:
+
+- ``one``: one device, the batch as one chunk (``--devices 1``, today's default);
+- ``one_half``: one device, chunks of half the batch, one after the other;
+- ``two``: two CPU devices (``jax_num_cpu_devices=2``), one half-batch chunk on each, at once.
+
+``two`` must equal ``one_half`` bit for bit (same compiled program per chunk); both differ from ``one`` in the
+last bits (another chunk size: ``lightning_pdiff/evaluation/evaluator.py``). Run it with both cores free, e.g.
+
+    python benchmarks/devices.py --env halfcheetah
+    python benchmarks/devices.py --env ant
+
+The last line printed is ``speedup=<one / two wall time>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from collections.abc import Sequence
+
+
+def main(args: Sequence[str] | None = None) -> float:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="halfcheetah")
+    parser.add_argument("--policies", type=int, default=64, help="the generator's --batch-size")
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--episode-length", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=3)
+    ns = parser.parse_args(args)
+
+    import numpy as np
+    import torch
+
+    from lightning_pdiff.archive.spec import PolicySpec
+    from lightning_pdiff.envs import get_env_spec
+    from lightning_pdiff.evaluation.evaluator import Evaluator, use_host_devices
+    from lightning_pdiff.platform import xla_max_isa
+    from lightning_pdiff.qd.generator import initial_policies
+
+    use_host_devices(2)  # before anything runs JAX
+    env_spec = get_env_spec(ns.env)
+    spec = PolicySpec(env_spec.obs_dim, env_spec.action_dim)
+    b, e, t = ns.policies, ns.episodes, ns.episode_length
+    half = -(-b // 2)
+    # PPGA-initialised actors, each nudged as an emitter's candidates are, so they differ.
+    rng = np.random.default_rng(0)
+    params = initial_policies(spec, b, seed=0) + 0.02 * rng.standard_normal((b, spec.num_params)).astype(np.float32)
+    params = torch.from_numpy(params.astype(np.float32))
+    common = dict(num_policies=b, num_episodes=e, episode_length=t)
+    evaluators = {
+        "one": Evaluator(ns.env, spec, **common),
+        "one_half": Evaluator(ns.env, spec, chunk_size=half, **common),
+        "two": Evaluator(ns.env, spec, devices=2, **common),
+    }
+    compile_s = {}
+    for name, ev in evaluators.items():
+        t0 = time.perf_counter()
+        ev.compile()
+        compile_s[name] = time.perf_counter() - t0
+
+    results, walls = {}, {name: [] for name in evaluators}
+    for name, ev in evaluators.items():  # warm-up
+        results[name] = ev.evaluate(params, None, None, seed=0)
+    for _ in range(ns.repeats):
+        for name, ev in evaluators.items():
+            t0 = time.perf_counter()
+            ev.evaluate(params, None, None, seed=0)
+            walls[name].append(time.perf_counter() - t0)
+
+    steps = int(results["one"].episode_lengths.sum())
+    print(f"env={ns.env} policies={b} episodes={e} episode_length={t} steps={steps:,} "
+          f"xla_cpu_max_isa={xla_max_isa() or 'native'} cores={os.cpu_count()}")
+    for name, ev in evaluators.items():
+        wall = statistics.median(walls[name])
+        print(f"{name:9s} devices={ev.devices} chunk={ev.chunk_size:3d}  {wall:7.2f} s/batch  "
+              f"{steps / wall:9,.0f} steps/s  (median of {ns.repeats}; compile {compile_s[name]:.0f} s)")
+    same = all(np.array_equal(getattr(results["two"], f), getattr(results["one_half"], f), equal_nan=True)
+               for f in ("episode_returns", "episode_measures", "episode_lengths"))
+    moved = float(np.nanmax(np.abs(results["one"].objectives - results["one_half"].objectives)))
+    print(f"two == one_half bit for bit: {same}; largest return change from one to one_half: {moved:.4g}")
+    speedup = statistics.median(walls["one"]) / statistics.median(walls["two"])
+    print(f"two_over_one_half={statistics.median(walls['one_half']) / statistics.median(walls['two']):.3f}")
+    print(f"speedup={speedup:.3f}")
+    return speedup
+
+
+if __name__ == "__main__":
+    main()

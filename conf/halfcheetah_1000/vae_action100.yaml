@@ -1,0 +1,28 @@
+# halfcheetah, 1000-step archive: stage 3 of the walker2d 1000-step recipe (conf/walker2d_1000/vae_action100.yaml, the same
+# settings): from stage 2's weights, the action loss at weight 100, 250 epochs. Its last checkpoint is the LDM's VAE.
+# Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
+# callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
+# <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
+seed_everything: 0
+model:
+  class_path: lightning_pdiff.models.vae.VAEModule
+  init_args:
+    latent_shape: [16, 4, 4]
+    init_weights: runs/halfcheetah_1000/vae_action/checkpoints/last.ckpt
+    functional_weight: 100.0
+    lr: 3.0e-04
+data:
+  class_path: lightning_pdiff.data.PolicyDataModule
+  init_args:
+    archive_path: runs/archives/halfcheetah_cma_50x50_t1000.safetensors
+    val_fraction: 0.0
+trainer:
+  max_epochs: 250
+  gradient_clip_val: 1.0
+  default_root_dir: runs/halfcheetah_1000/vae_action100
+rollout:
+  every_n_epochs: 100
+checkpoint:
+  monitor: val/action_rel_error
+  mode: min
+  filename: "epoch{epoch:04d}-action_err{val/action_rel_error:.4f}"
