@@ -15,6 +15,13 @@ last bits (another chunk size: ``lightning_pdiff/evaluation/evaluator.py``). Run
     python benchmarks/devices.py --env ant
 
 The last line printed is ``speedup=<one / two wall time>``.
+
+Measured on a 2-core AMD EPYC (AVX2; jax 0.10.2, the lock), ``--env halfcheetah --repeats 2``, the other core's
+long run paused: ``one`` 13.34 s per batch (9,599 steps/s), ``one_half`` 16.21 s, ``two`` 7.59 s (16,867 steps/s),
+``two == one_half`` bit for bit, speedup x1.757. Timings move by a fifth between runs on this shared machine (an
+earlier run gave ``one`` 17.0 s and ``one_half`` 13.4 s). Before each device got its own calling thread, the two
+devices ran one after the other (``two`` 13.8 s against ``one_half`` 13.4 s): the CPU client runs a call in the thread
+that makes it.
 """
 
 from __future__ import annotations

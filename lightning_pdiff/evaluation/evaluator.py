@@ -19,15 +19,18 @@ size, ideally in the same call. The chunk size depends only on ``num_policies``,
 the memory budget, so the same settings always give the same numbers.
 
 Several host devices (``devices=2``, :func:`use_host_devices`): the chunks are dispatched in turn to the CPU
-devices JAX was started with, each running the same compiled program on its own thread, so two cores roll out two
-chunks at once. The batch is then cut into chunks of ``ceil(num_policies / devices)``, and every result is the one
-a single device gives at that chunk size (``chunk_size=...``), bit for bit.
+devices JAX was started with, each device's calls made from a Python thread of its own (the CPU client runs a call
+in the thread that makes it), so two cores roll out two chunks at once. The batch is then cut into chunks of
+``ceil(num_policies / devices)``, and every result is the one a single device gives at that chunk size
+(``chunk_size=...``), bit for bit. One generator batch of halfcheetah (64 x 2 episodes x 1000 steps) on a 2-core AMD
+EPYC: 7.6 s on two devices against 13.3 s as one chunk on one (x1.76; ``benchmarks/devices.py``).
 """
 
 from __future__ import annotations
 
 # XLA_PYTHON_CLIENT_PREALLOCATE=false (torch and JAX sharing a GPU) is set once, in lightning_pdiff/__init__.py,
 # which runs before this module and before any other that imports JAX.
+import concurrent.futures  # noqa: E402
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import os
@@ -551,10 +554,8 @@ class Evaluator:
         devices = jax.devices()[: self.devices]
 
         c = self.chunk_size
-        outs = []
-        # Dispatch every chunk before reading any back, so host-side slicing overlaps the rollouts (and, with
-        # several devices, the chunks run at once, one per device).
-        for i, s in enumerate(range(0, b, c)):
+        chunks = []
+        for s in range(0, b, c):
             n = min(c, b - s)
             parts = [flat[s : s + n], mean[s : s + n], var[s : s + n], seeds[s : s + n]]
             if n < c:
@@ -563,10 +564,20 @@ class Evaluator:
                 parts = [
                     jnp.concatenate([p, jnp.full((c - n, *p.shape[1:]), f, p.dtype)]) for p, f in zip(parts, fills)
                 ]
-            d = i % self.devices
-            if d:
-                parts = jax.device_put(parts, devices[d])
-            outs.append((n, fns[d](*parts)))
+            chunks.append((n, parts))
+        if self.devices == 1:
+            # Dispatch every chunk before reading any back, so host-side slicing overlaps the rollouts.
+            outs = [(n, fns[0](*parts)) for n, parts in chunks]
+        else:
+            # One thread per device, each running its share of the chunks (chunk i on device i % devices): the
+            # CPU client runs a call in the thread that makes it, so calls from one thread would run in turn.
+            def run_on(d: int) -> list[tuple[int, Any]]:
+                mine = [(n, jax.device_put(parts, devices[d]) if d else parts) for n, parts in chunks[d :: self.devices]]
+                return [(n, jax.block_until_ready(fns[d](*parts))) for n, parts in mine]
+
+            with concurrent.futures.ThreadPoolExecutor(self.devices) as pool:
+                shares = list(pool.map(run_on, range(self.devices)))
+            outs = [shares[i % self.devices][i // self.devices] for i in range(len(chunks))]
         host = {name: np.concatenate([np.asarray(out[name])[:n] for n, out in outs]) for name in outs[0][1]}
         return self._summarise(host)
 
