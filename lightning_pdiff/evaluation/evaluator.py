@@ -493,10 +493,8 @@ class Evaluator:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
         if not spec.has_logstd and not deterministic:
             raise ValueError("stochastic evaluation needs policies with actor_logstd")
-        if devices < 1:
-            raise ValueError(f"devices must be at least 1, got {devices}")
-        # Before the env: building one runs JAX, which fixes the CPU device count.
-        self.devices = len(use_host_devices(int(devices))) if devices > 1 else 1
+        # Before the env: building one runs JAX, which fixes the CPU device count (use_host_devices refuses < 1).
+        self.devices = 1 if devices == 1 else len(use_host_devices(int(devices)))
         self.env = env_for_policies(env, backend, spec, allow_contactless)
         self.spec = spec
         self.num_episodes = int(num_episodes)
