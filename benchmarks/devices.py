@@ -27,9 +27,7 @@ that makes it.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import time
 from collections.abc import Sequence
 
 
@@ -43,47 +41,27 @@ def main(args: Sequence[str] | None = None) -> float:
     ns = parser.parse_args(args)
 
     import numpy as np
-    import torch
+    from _evaluators import nudged_actors, print_header, time_in_turn
 
     from lightning_pdiff.archive.spec import PolicySpec
     from lightning_pdiff.envs import get_env_spec
     from lightning_pdiff.evaluation.evaluator import Evaluator, use_host_devices
-    from lightning_pdiff.platform import xla_max_isa
-    from lightning_pdiff.qd.generator import initial_policies
 
     use_host_devices(2)  # before anything runs JAX
     env_spec = get_env_spec(ns.env)
     spec = PolicySpec(env_spec.obs_dim, env_spec.action_dim)
     b, e, t = ns.policies, ns.episodes, ns.episode_length
     half = -(-b // 2)
-    # PPGA-initialised actors, each nudged as an emitter's candidates are, so they differ.
-    rng = np.random.default_rng(0)
-    params = initial_policies(spec, b, seed=0) + 0.02 * rng.standard_normal((b, spec.num_params)).astype(np.float32)
-    params = torch.from_numpy(params.astype(np.float32))
+    params = nudged_actors(spec, b)
     common = dict(num_policies=b, num_episodes=e, episode_length=t)
     evaluators = {
         "one": Evaluator(ns.env, spec, **common),
         "one_half": Evaluator(ns.env, spec, chunk_size=half, **common),
         "two": Evaluator(ns.env, spec, devices=2, **common),
     }
-    compile_s = {}
-    for name, ev in evaluators.items():
-        t0 = time.perf_counter()
-        ev.compile()
-        compile_s[name] = time.perf_counter() - t0
+    results, walls, compile_s = time_in_turn(evaluators, params, ns.repeats)
 
-    results, walls = {}, {name: [] for name in evaluators}
-    for name, ev in evaluators.items():  # warm-up
-        results[name] = ev.evaluate(params, None, None, seed=0)
-    for _ in range(ns.repeats):
-        for name, ev in evaluators.items():
-            t0 = time.perf_counter()
-            ev.evaluate(params, None, None, seed=0)
-            walls[name].append(time.perf_counter() - t0)
-
-    steps = int(results["one"].episode_lengths.sum())
-    print(f"env={ns.env} policies={b} episodes={e} episode_length={t} steps={steps:,} "
-          f"xla_cpu_max_isa={xla_max_isa() or 'native'} cores={os.cpu_count()}")
+    steps = print_header(ns, results["one"])
     for name, ev in evaluators.items():
         wall = statistics.median(walls[name])
         print(f"{name:9s} devices={ev.devices} chunk={ev.chunk_size:3d}  {wall:7.2f} s/batch  "
