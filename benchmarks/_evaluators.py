@@ -14,7 +14,8 @@ def nudged_actors(spec: Any, count: int) -> Any:
     from lightning_pdiff.qd.generator import initial_policies
 
     rng = np.random.default_rng(0)
-    params = initial_policies(spec, count, seed=0) + 0.02 * rng.standard_normal((count, spec.num_params))
+    noise = rng.standard_normal((count, spec.num_params)).astype(np.float32)
+    params = initial_policies(spec, count, seed=0) + 0.02 * noise
     return torch.from_numpy(params.astype(np.float32))
 
 
