@@ -93,6 +93,36 @@ def test_a_command_stopped_by_ctrl_c_exits_130_with_one_line(capsys):
         run_command(ctrl_c, debug=True)
 
 
+def test_a_ctrl_c_swallowed_by_a_gc_callback_still_stops_the_next_step(monkeypatch, capsys):
+    """Python drops an exception raised inside a garbage-collector callback (JAX registers one): a Ctrl-C that
+    lands there must still stop a long loop at its next step, as ``pdiff archive generate`` once ran on without it."""
+    import gc
+
+    from lightning_pdiff import sigint
+
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+    steps = []
+
+    def command():
+        def press_ctrl_c_here(phase, info):
+            gc.callbacks.remove(press_ctrl_c_here)
+            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)  # the handler, run where a real SIGINT may run it
+
+        gc.callbacks.append(press_ctrl_c_here)
+        gc.collect()
+        for step in range(3):
+            sigint.check()
+            steps.append(step)
+
+    before = signal.getsignal(signal.SIGINT)
+    assert run_command(command) == 130
+    assert dropped == [KeyboardInterrupt] and steps == []
+    assert interrupted_line(capsys.readouterr().err).startswith("pdiff: interrupted: nothing was kept")
+    assert signal.getsignal(signal.SIGINT) is before
+    sigint.check()  # nothing pending once the command is over
+
+
 def test_reconstruct_keeps_the_cached_rollout_passes(tmp_path):
     from lightning_pdiff.cli.reconstruct import _cache
 

@@ -21,6 +21,7 @@ import threading
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 
+from lightning_pdiff import sigint
 from lightning_pdiff.archive import ArchiveError
 from lightning_pdiff.cli import interrupt
 from lightning_pdiff.platform import EnvBuildError
@@ -105,11 +106,12 @@ def run_command(command: Callable[[], int | None], debug: bool = False, hint: Ca
     """
     # Lightning ignores SIGINT while it stops an interrupted fit and leaves it so; a caller in the same process
     # (a notebook, a test) gets its Ctrl-C back.
-    sigint = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+    previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
     interrupt.quiet_lightning_notice()
     with interrupt.watch() as progress:
         try:
-            return int(command() or 0)
+            with sigint.installed():
+                return int(command() or 0)
         except (KeyboardInterrupt, SystemExit) as e:
             if debug or not interrupt.interrupted(e):
                 raise
@@ -124,8 +126,8 @@ def run_command(command: Callable[[], int | None], debug: bool = False, hint: Ca
             print(f"pdiff: error: {message}", file=sys.stderr)
             return 2
         finally:
-            if sigint is not None and signal.getsignal(signal.SIGINT) is not sigint:
-                signal.signal(signal.SIGINT, sigint)
+            if previous is not None and signal.getsignal(signal.SIGINT) is not previous:
+                signal.signal(signal.SIGINT, previous)
 
 
 def run_tool(argv: Sequence[str], debug: bool = False) -> int:

@@ -44,6 +44,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from lightning_pdiff import sigint  # noqa: E402
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec  # noqa: E402
 from lightning_pdiff.envs.locomotion import LocomotionEnv, make_env  # noqa: E402
 
@@ -542,6 +543,7 @@ class Evaluator:
         Returns:
             The :class:`EvalResult`.
         """
+        sigint.check()  # a Ctrl-C that a garbage-collector callback swallowed since the last call
         b = int(params.shape[0])
         o = self.spec.obs_dim
         flat = to_jax(params, "params", (b, self.spec.num_params))

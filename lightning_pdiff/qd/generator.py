@@ -49,6 +49,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from lightning_pdiff import sigint
 from lightning_pdiff.archive import Archive, ArchiveError, EnvInfo, GridSpec, PolicySpec, load_archive, save_archive
 from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP, qd_score
 
@@ -378,6 +379,7 @@ class ArchiveGenerator:
         with tqdm(total=cfg.iterations, initial=self.iteration, disable=not self.progress, desc=cfg.algorithm_name,
                   unit="it", dynamic_ncols=True) as bar:
             while self.iteration < cfg.iterations:
+                sigint.check()  # a Ctrl-C that a garbage-collector callback swallowed during the last step
                 self.step()
                 self.elapsed = time.perf_counter() - t0
                 row = self.stats()
