@@ -115,11 +115,15 @@ def test_a_ctrl_c_swallowed_by_a_gc_callback_still_stops_the_next_step(monkeypat
             sigint.check()
             steps.append(step)
 
-    before = signal.getsignal(signal.SIGINT)
-    assert run_command(command) == 130
+    # As a fresh `pdiff` process has it (an earlier test in this process may have left SIGINT ignored).
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        assert run_command(command) == 130
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert dropped == [KeyboardInterrupt] and steps == []
     assert interrupted_line(capsys.readouterr().err).startswith("pdiff: interrupted: nothing was kept")
-    assert signal.getsignal(signal.SIGINT) is before
     sigint.check()  # nothing pending once the command is over
 
 
