@@ -1,12 +1,14 @@
-# ant, 1000-step archive (runs/archives/ant_cma_10x4_t1000.safetensors: 2,043 elites, 10^4 grid), stage 1 of
+# ant, 1000-step archive (runs/archives/ant_cma_10x4_t1000.safetensors: 2,002 elites, 10^4 grid), stage 1 of
 # the walker2d 1000-step recipe (conf/walker2d_1000/vae.yaml, the same settings; only the archive and the run folders
 # differ, tests/test_configs.py holds them equal): the parameter loss, a 16x4x4 latent, 300 epochs (64 steps each),
 # rollouts every 100 epochs.
 #   pdiff fit --config conf/ant_1000/vae.yaml && pdiff fit --config conf/ant_1000/vae_action.yaml \
 #       && pdiff fit --config conf/ant_1000/vae_action100.yaml && pdiff fit --config conf/ant_1000/ldm.yaml
-# The archive is not shipped (about 85 MB); make it first (about 62 min on one core; README "Table 2" has its SHA-256):
+# The archive is not shipped (about 85 MB); make it first (42 min on two cores; README "Table 2" has its SHA-256 and
+# the one-core command, which makes a slightly different archive of 2,043 elites in about 66 min):
 #   pdiff archive generate --env ant --grid 10 10 10 10 --iterations 450 --batch-size 64 --episodes 2 --episode-length 1000 \
-#       --seed 0 --checkpoint-every 10 --float16 --algorithm cma_mae --survivors-only --out runs/archives/ant_cma_10x4_t1000.safetensors
+#       --seed 0 --checkpoint-every 10 --float16 --algorithm cma_mae --survivors-only --devices 2 \
+#       --out runs/archives/ant_cma_10x4_t1000.safetensors
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.
