@@ -4,8 +4,8 @@
 # rollouts every 100 epochs.
 #   pdiff fit --config conf/ant_1000/vae.yaml && pdiff fit --config conf/ant_1000/vae_action.yaml \
 #       && pdiff fit --config conf/ant_1000/vae_action100.yaml && pdiff fit --config conf/ant_1000/ldm.yaml
-# The archive is not shipped (about 85 MB); make it first (42 min on two cores; README "Table 2" has its SHA-256 and
-# the one-core command, which makes a slightly different archive of 2,043 elites in about 66 min):
+# The archive is not shipped (about 85 MB); make it first (42 min on two cores; README "Table 2" has its SHA-256).
+# Without --devices 2 the same command makes a slightly different archive (2,043 elites, about 66 min on one core):
 #   pdiff archive generate --env ant --grid 10 10 10 10 --iterations 450 --batch-size 64 --episodes 2 --episode-length 1000 \
 #       --seed 0 --checkpoint-every 10 --float16 --algorithm cma_mae --survivors-only --devices 2 \
 #       --out runs/archives/ant_cma_10x4_t1000.safetensors
