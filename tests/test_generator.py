@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from lightning_pdiff.archive import ArchiveError, load_archive
+from lightning_pdiff.cli.main import main
 from lightning_pdiff.qd.generator import ArchiveGenerator, GeneratorConfig, RunningObsStats
 
 # One small shape for every test here, so the rollout compiles once.
@@ -51,7 +52,7 @@ def test_elites_reproduce_with_their_own_seeds_and_normalisers(finished):
     np.testing.assert_allclose(res.measures, archive.measures, atol=0.02)
 
 
-def test_killed_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+def test_killed_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):
     out = tmp_path / "r.safetensors"
     gen = ArchiveGenerator(CFG, out, progress=False)
     real_step = gen.step
@@ -68,6 +69,19 @@ def test_killed_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
     assert ckpt.exists() and not out.exists()
     saved = load_archive(ckpt)
     assert saved.metadata["generator_state"]["iteration"] == 4
+
+    # The same command again without --resume once started over and wrote iteration 1 over this checkpoint.
+    before = ckpt.read_bytes()
+    command = ["archive", "generate", "--env", "walker2d", "--grid", "10", "10", "--iterations", "6", "--batch-size",
+               "8", "--episodes", "2", "--episode-length", "100", "--checkpoint-every", "2", "--float16",
+               "--algorithm", "iso_line", "--out", str(out)]
+    capsys.readouterr()
+    assert main(command) == 2
+    assert capsys.readouterr().err == (f"pdiff: error: {ckpt}: the checkpoint of an unfinished run of {out} exists "
+                                       "(pass --resume to go on from it, or --overwrite to start again and replace "
+                                       "it)\n")
+    assert ckpt.read_bytes() == before and not out.exists()
+    assert ArchiveGenerator(CFG, out, overwrite=True, progress=False).iteration == 0  # --overwrite starts again
 
     resumed = ArchiveGenerator(CFG, out, resume=True, progress=False)
     assert resumed.iteration == 4 and len(resumed.archive) == len(saved)

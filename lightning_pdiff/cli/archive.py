@@ -209,8 +209,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="CPU devices (cores) to spread each batch over, e.g. 2 on a 2-core machine (the batch "
                           "then runs in BATCH/DEVICES chunks: numbers differ in the last bits from --devices 1)")
     gen.add_argument("--out", required=True)
-    gen.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
-    gen.add_argument("--overwrite", action="store_true")
+    gen.add_argument("--resume", action="store_true",
+                     help="continue from OUT's checkpoint (OUT without .safetensors, plus .ckpt.safetensors)")
+    gen.add_argument("--overwrite", action="store_true",
+                     help="replace OUT if it exists, and start again where OUT's checkpoint exists (the new run's "
+                          "first checkpoint replaces it); without --resume or --overwrite an existing checkpoint "
+                          "is refused")
     gen.add_argument("--float16", action="store_true",
                      help="store parameters as float16 (candidates are rounded before evaluation)")
     gen.set_defaults(func=cmd_generate)

@@ -198,7 +198,9 @@ class ArchiveGenerator:
         config: The run's settings.
         out: Final archive path.
         resume: Continue from ``<out>.ckpt.safetensors`` if it exists.
-        overwrite: Allow replacing an existing ``out``.
+        overwrite: Allow replacing an existing ``out``, and starting again where the checkpoint of an unfinished run
+            exists (the new run's first checkpoint replaces it). Without ``resume`` or ``overwrite`` an existing
+            checkpoint is refused: a fresh run would write over it.
         progress: Show a tqdm progress bar with coverage and QD score.
     """
 
@@ -206,9 +208,6 @@ class ArchiveGenerator:
         self, config: GeneratorConfig, out: str | Path, resume: bool = False, overwrite: bool = False,
         progress: bool = True,
     ) -> None:
-        from lightning_pdiff.envs import get_env_spec
-        from lightning_pdiff.evaluation.evaluator import Evaluator
-
         self.config = config
         self.out = Path(out)
         self.checkpoint_path = self.out.with_name(self.out.name.removesuffix(".safetensors") + ".ckpt.safetensors")
@@ -219,6 +218,14 @@ class ArchiveGenerator:
             extra = f" and its checkpoint {self.checkpoint_path} is missing, so --resume cannot continue it" \
                 if resume else ""
             raise FileExistsError(f"{self.out}: already exists{extra} (pass --overwrite to replace it)")
+        # A fresh run would write its first checkpoint over the one an unfinished (killed) run left.
+        if self.checkpoint_path.exists() and not resume and not overwrite:
+            raise FileExistsError(
+                f"{self.checkpoint_path}: the checkpoint of an unfinished run of {self.out} exists (pass --resume to go "
+                "on from it, or --overwrite to start again and replace it)")
+        from lightning_pdiff.envs import get_env_spec
+        from lightning_pdiff.evaluation.evaluator import Evaluator
+
         self.progress = progress
         env_spec = get_env_spec(config.env)
         if len(config.grid_dims) != env_spec.measure_dim:
