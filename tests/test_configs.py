@@ -20,7 +20,7 @@ MODEL_CONFIGS = sorted(p for p in CONF.rglob("*.yaml") if p.parent.name != "trai
 ENVS = ("ant", "halfcheetah", "hopper", "humanoid", "walker2d")
 TINY = REPO / "tests" / "conf" / "vae_tiny.yaml"
 
-#: The measured recipe (README "Fidelity on the shipped archive"; once conf/walker2d/{vae_cpu,ldm_cpu_fourier}.yaml).
+#: The measured recipe of the 250-step archive (docs/training.md, "The module defaults"; figures in docs/results.md).
 RECIPE = {
     "vae": {
         "model": {"latent_shape": [4, 4, 4], "ghn_hidden": 32, "normalize": True, "kl_coef": 1e-6,
@@ -153,7 +153,7 @@ def test_the_1000_step_recipes_keep_the_paths_their_runs_use(recipe, tmp_path, m
             assert cfg["checkpoint"]["monitor"] == "val/action_rel_error" and cfg["checkpoint"]["mode"] == "min"
 
 
-#: The 1000-step recipe on the other envs' archives (not shipped; README "Table 2"), by config folder.
+#: The 1000-step recipe on the other envs' archives (not shipped; docs/results.md, "Table 2"), by config folder.
 OTHER_1000 = {"ant_1000": "runs/archives/ant_cma_10x4_t1000.safetensors",
               "halfcheetah_1000": "runs/archives/halfcheetah_cma_50x50_t1000.safetensors"}
 

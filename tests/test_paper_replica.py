@@ -3,7 +3,7 @@
 Parameter counts are pinned to the research code's (``SumeetBatra/diffusion_models``: ``algorithm/train.py``'s
 ``ConditionalUNet``, ``autoencoders/policy/hypernet.py``'s encoder, ``MLP_GHN`` decoder and obs-normaliser
 decoder, measured for walker2d with ``ghn_hid=16``, ``enc_fc_hid=obsnorm_hid=64``, measure_dim 2), less exactly the
-parameters the replica leaves out for a stated reason; our defaults are pinned too, so the README's side-by-side
+parameters the replica leaves out for a stated reason; our defaults are pinned too, so the docs' side-by-side
 table stays true.
 """
 
@@ -105,7 +105,7 @@ def test_every_paper_config_spells_out_the_paper_settings_the_defaults_left(env)
     assert all(_defaults(LatentDiffusionModule)[k] != v for k, v in PAPER_LDM.items())
 
 
-#: The measured recipe (README "Fidelity on the shipped archive"), which the per-env configs take from the module
+#: The measured recipe (docs/training.md, "The module defaults"), which the per-env configs take from the module
 #: defaults: the settings the walker2d recipe configs spelled out before they became the defaults.
 MEASURED_VAE = dict(latent_shape=(4, 4, 4), ghn_hidden=32, normalize=True, kl_coef=1e-6, functional_weight=0.0, lr=1e-3,
                     lr_schedule="cosine", lr_final_fraction=0.01)
@@ -124,7 +124,7 @@ def test_the_module_defaults_are_the_measured_recipe(module, recipe):
 
 
 def test_our_layout_sizes_are_unchanged():
-    # The networks' own defaults (GHN16, the condition through cross-attention only), the README's table.
+    # The networks' own defaults (GHN16, the condition through cross-attention only), the table in docs/training.md.
     vae = PolicyVAE(WALKER2D)
     assert count_parameters(vae.decoder) == 2_574_894
     assert count_parameters(vae.encoder) == 262_752
@@ -259,3 +259,23 @@ def test_replica_vae_trains_and_the_replica_ldm_generates_from_its_checkpoint(tm
     assert count_parameters(loaded.unet) == 9_801_284
     generated = loaded.generate(torch.rand(3, 2), num_steps=5)
     assert generated.params.shape == (3, WALKER2D.num_params) and torch.isfinite(generated.params).all()
+
+
+def test_the_docs_parameter_table_quotes_these_counts(walker2d_ldm):
+    """docs/training.md's walker2d columns (research code, our replica, our default) are the counts pinned above."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "training.md").read_text()
+    lines = text[text.index("| component |"):].split("\n\n")[0].splitlines()[2:]
+    rows = {cells[0].strip("* "): [c.strip("* ").split(" ")[0] for c in cells[1:4]]
+            for cells in ([c.strip() for c in line.strip("|").split("|")] for line in lines)}
+    replica, default = _vae_module("walker2d", WALKER2D).vae, PolicyVAE(WALKER2D)
+    expected = {
+        "UNet": (RESEARCH_UNET_PARAMS - RESEARCH_MEASURE_MLP - RESEARCH_LOGVAR, count_parameters(walker2d_ldm.unet),
+                 count_parameters(ConditionalUNet())),
+        "GHN decoder": (RESEARCH_DECODER, count_parameters(replica.decoder.hypernet),
+                        count_parameters(default.decoder.hypernet)),
+        "obs-normaliser decoder": (RESEARCH_OBS_DECODER, count_parameters(replica.decoder.obs_decoder),
+                                   count_parameters(default.decoder.obs_decoder)),
+        "encoder (training only)": (RESEARCH_ENCODER, count_parameters(replica.encoder), count_parameters(default.encoder)),
+    }
+    for component, counts in expected.items():
+        assert rows[component] == [f"{n:,}" for n in counts], component
