@@ -53,7 +53,7 @@ def main() -> None:
     from lightning_pdiff.testing.fixtures import make_archive
 
     spec = PolicySpec(227, 17)
-    small = make_archive(64, spec, grid_dims=(50, 50), env="humanoid", seed=0)
+    small = make_archive(64, spec, grid_dims=(50, 50), env="humanoid", backend="brax-v1", seed=0)  # PPGA's humanoid
     n = args.policies
     reps = -(-n // 64)
     big = small.select(np.tile(np.arange(64), reps)[:n])

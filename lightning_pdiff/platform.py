@@ -4,11 +4,18 @@ Brax rollouts on CPU are bit-exact only on the same CPU and the same versions (X
 vector extensions, and the versions decide the physics constants). The archive generator records
 :func:`platform_info` in every archive it writes, so a replay can tell "same platform: expect equality" from
 "other platform: expect a tolerance". ``pdiff doctor`` prints the same facts.
+
+``XLA_FLAGS=--xla_cpu_max_isa=<ISA>`` caps the instruction set XLA compiles for. XLA ignores a value it does not
+know (it logs one line and compiles for the host's own instruction set), so :func:`check_xla_flags` refuses such a
+value before Brax or JAX compiles anything: every env build (:func:`lightning_pdiff.envs.make_env`) and every platform
+record checks it.
 """
 
 from __future__ import annotations
 
+import os
 import platform
+import re
 from importlib import metadata
 from typing import Any
 
@@ -22,6 +29,19 @@ ROLLOUT_PACKAGES: tuple[str, ...] = ("jax", "jaxlib", "brax", "mujoco", "mujoco-
 
 #: CPU flags that change what XLA emits for the rollouts (vector widths, FMA).
 _VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "asimd", "sve")
+
+
+#: The ``--xla_cpu_max_isa`` values XLA accepts on x86 CPUs, oldest first, in any case (XLA's ``CpuFeatureFromString``
+#: upper-cases the value; the flag's help in jaxlib 0.10.2 lists these). ``AMX`` means AMX_BF16 and AMX_INT8.
+XLA_MAX_ISA_X86: tuple[str, ...] = ("SSE4_2", "AVX", "AVX2", "AVX512", "AVX512_VNNI", "AVX512_BF16", "AMX", "AMX_FP16")
+
+#: The same on AArch64 CPUs (XLA ignores these on x86, and the x86 ones on AArch64).
+XLA_MAX_ISA_AARCH64: tuple[str, ...] = ("NEON", "SVE", "SVE2")
+
+
+class XlaFlagsError(ValueError):
+    """``XLA_FLAGS`` holds a value that XLA would ignore (the message names the flag, the value and the accepted
+    ones)."""
 
 
 class EnvBuildError(RuntimeError):
@@ -73,11 +93,46 @@ def xla_max_isa() -> str | None:
 
     Under such a cap XLA compiles as for an older CPU, so its rollouts differ from the host's own: a platform
     record with a cap never matches one without.
-    """
-    import os
-    import re
 
-    found = re.findall(r"--xla_cpu_max_isa=(\S+)", os.environ.get("XLA_FLAGS", ""))
+    Raises:
+        XlaFlagsError: a value XLA would ignore (:func:`check_xla_flags`).
+    """
+    return check_xla_flags()
+
+
+def accepted_max_isa(machine: str | None = None) -> tuple[str, ...]:
+    """The ``--xla_cpu_max_isa`` values XLA acts on for a CPU architecture (``platform.machine()`` by default)."""
+    machine = (machine or platform.machine()).lower()
+    if machine in ("x86_64", "amd64", "i386", "i686", "x86"):
+        return XLA_MAX_ISA_X86
+    if machine in ("aarch64", "arm64"):
+        return XLA_MAX_ISA_AARCH64
+    return XLA_MAX_ISA_X86 + XLA_MAX_ISA_AARCH64
+
+
+def check_xla_flags(flags: str | None = None, machine: str | None = None) -> str | None:
+    """The cap ``--xla_cpu_max_isa=...`` in ``flags`` (default ``$XLA_FLAGS``) sets, upper-case, ``None`` if none.
+
+    Args:
+        flags: The flags (``XLA_FLAGS``'s value).
+        machine: The CPU architecture (default: this machine's).
+
+    Raises:
+        XlaFlagsError: a value XLA does not act on for this architecture (XLA itself would ignore it with a log
+            line and compile for the host's own instruction set), on one line naming ``XLA_FLAGS``, the value and
+            the accepted values.
+    """
+    flags = os.environ.get("XLA_FLAGS", "") if flags is None else flags
+    found = re.findall(r"--xla_cpu_max_isa=(\S*)", flags)
+    machine = machine or platform.machine()
+    accepted = accepted_max_isa(machine)
+    for value in found:
+        if value.upper() not in accepted:
+            raise XlaFlagsError(
+                f"XLA_FLAGS: --xla_cpu_max_isa={value} is not an instruction set XLA knows on {machine} (XLA "
+                f"would ignore it and compile for this CPU's own; give one of {', '.join(accepted)}, in any case, "
+                "or leave the flag out)"
+            )
     return found[-1].upper() if found else None
 
 

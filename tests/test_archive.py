@@ -282,3 +282,33 @@ def test_corrupt_compressed_parameters_name_the_file(tmp_path, small_archive):
     path.write_bytes(bytes(raw))
     with pytest.raises(ArchiveError, match=r"z\.safetensors: compressed parameters"):
         load_archive(path)
+
+
+# -------------------------------------------------------------------------- the recorded env fits the policies
+def test_recorded_env_must_fit_the_policies_on_read(tmp_path, small_archive):
+    import dataclasses
+
+    from lightning_pdiff.archive import EnvInfo
+
+    def saved(env: EnvInfo, name: str):
+        return save_archive(dataclasses.replace(small_archive, env=env), tmp_path / name)
+
+    # walker2d-shaped elites (17 obs, 6 actions, 2 measures) recorded as walker2d and as halfcheetah: both fit.
+    assert load_archive(saved(EnvInfo("halfcheetah"), "c.safetensors")).env.name == "halfcheetah"
+    for env, sizes in (("hopper", "obs 11, act 3, 1 measure"), ("ant", "obs 27, act 8, 4 measures"),
+                       ("humanoid", "obs 244, act 17, 2 measures")):
+        path = saved(EnvInfo(env), f"{env}.safetensors")
+        with pytest.raises(ArchiveError, match=rf"{path}: records env {env}, .*obs 17, act 6, 2 measures.*{sizes}"):
+            load_archive(path)
+    # Brax v1 (PPGA) halfcheetah observes 18 numbers, not 17.
+    with pytest.raises(ArchiveError, match=r"halfcheetah \(Brax v1\) has obs 18"):
+        load_archive(saved(EnvInfo("halfcheetah", "brax-v1"), "v1.safetensors"))
+    # An archive that records no env, or one the table does not know, is not checked.
+    assert load_archive(saved(None, "none.safetensors")).env is None
+    assert load_archive(saved(EnvInfo("walker3d"), "w3.safetensors")).env.name == "walker3d"
+
+
+def test_env_hint_of_a_ppga_pickle_is_checked_too(tmp_path, small_archive):
+    ppga_dataframe(small_archive).to_pickle(tmp_path / "p.pkl")
+    with pytest.raises(ArchiveError, match=r"p\.pkl: records env ant \(Brax v1\)"):
+        load_archive(tmp_path / "p.pkl", trust_pickle=True, env="ant", grid_dims=(10, 10))

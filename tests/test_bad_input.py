@@ -9,6 +9,7 @@ stderr of ``pdiff fit`` (Lightning's own logging included)."""
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 import socket
@@ -557,3 +558,26 @@ def test_grid_dims_before_the_file_is_one_line_saying_where_it_goes(archive_file
 def test_argparse_errors_are_one_line(capsys):
     line = refused(capsys, ["sample", "--measures", "0.5"])
     assert "--checkpoint" in line and "pdiff sample --help" in line
+
+
+# ------------------------------------------------------------------------- 13. an env that the policies do not fit
+def _record_env(name: str):
+    def edit(meta: dict) -> None:
+        doc = json.loads(meta["archive"])
+        doc["env"]["name"] = name
+        meta["archive"] = json.dumps(doc)
+
+    return edit
+
+
+def test_policies_that_do_not_fit_the_recorded_env_are_refused_on_read(tiny_models, tmp_path, capsys):
+    """Walker2d-shaped policies in a file that says hopper: `archive info` names the file, hopper and both sizes."""
+    bad = rewrite_native(tiny_models["archive"], tmp_path / "hopper.safetensors", metadata=_record_env("hopper"))
+    line = refused(capsys, ["archive", "info", str(bad)])
+    assert str(bad) in line and "records env hopper" in line
+    assert "obs 17, act 6, 2 measures" in line and "hopper has obs 11, act 3, 1 measure" in line
+    assert "halfcheetah and walker2d" in line  # the envs those policies do fit
+    # The same policies recorded as halfcheetah (17 observations, 6 actions, 2 feet on current Brax) are read.
+    ok = rewrite_native(tiny_models["archive"], tmp_path / "cheetah.safetensors", metadata=_record_env("halfcheetah"))
+    assert main(["archive", "info", str(ok)]) == 0
+    capsys.readouterr()

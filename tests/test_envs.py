@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lightning_pdiff.archive.archive import Archive, ArchiveError, EnvInfo, GridSpec
+from lightning_pdiff.archive.archive import ENV_SHAPES, Archive, ArchiveError, EnvInfo, GridSpec
 from lightning_pdiff.archive.spec import PolicySpec
 from lightning_pdiff.envs import ENV_SPECS, check_archive_fits, check_backend, foot_contact, get_env_spec, make_env
 
@@ -25,6 +25,8 @@ def test_spec_matches_the_real_env(name: str) -> None:
     spec = get_env_spec(name)
     env = make_env(name)
     assert (env.obs_dim, env.action_dim) == (spec.obs_dim, spec.action_dim)
+    # The table archives are checked against on read, without Brax.
+    assert ENV_SHAPES[name] == (env.obs_dim, env.action_dim, env.measure_dim)
     sys = env.brax_env.sys
     assert tuple(sys.link_names[i] for i in spec.feet) == spec.foot_names
     # Links whose geoms collide with the floor (world body 0); MuJoCo body i is Brax link i - 1.

@@ -35,6 +35,26 @@ DEFAULT_GRID_DIMS: dict[str, tuple[int, ...]] = {
 }
 
 
+#: Observation, action and measure sizes of each env's policies on current Brax (brax 0.14.2; one measure per foot).
+#: The envs' registry, :data:`lightning_pdiff.envs.ENV_SPECS`, takes its sizes from here, and tests/test_envs.py
+#: checks them against the built envs; kept here so that reading an archive needs neither Brax nor JAX.
+ENV_SHAPES: dict[str, tuple[int, int, int]] = {
+    "walker2d": (17, 6, 2),
+    "halfcheetah": (17, 6, 2),
+    "hopper": (11, 3, 1),
+    "humanoid": (244, 17, 2),
+    "ant": (27, 8, 4),
+}
+
+#: The same sizes on Brax v1 (the backend ``brax-v1``: PPGA's archives), whose observations differ.
+BRAX_V1_ENV_SHAPES: dict[str, tuple[int, int, int]] = {
+    "walker2d": (17, 6, 2),
+    "halfcheetah": (18, 6, 2),
+    "ant": (87, 8, 4),
+    "humanoid": (227, 17, 2),
+}
+
+
 def qd_score(
     objectives: Any,
     traj_lengths: Any | None = None,
@@ -402,6 +422,38 @@ class Archive:
         except ValueError:
             out["qd_score_ppga"] = None
         return out
+
+
+def _describe_shapes(obs: int, act: int, measures: int) -> str:
+    return f"obs {obs}, act {act}, {measures} measure{'s' if measures != 1 else ''}"
+
+
+def check_env_shapes(archive: Archive) -> None:
+    """Refuse an archive whose policies do not have the sizes of the env it records.
+
+    The sizes come from :data:`ENV_SHAPES` (:data:`BRAX_V1_ENV_SHAPES` for a ``brax-v1`` archive); an archive that
+    records no env, or an env (or Brax v1 env) not listed there, is not checked.
+
+    Raises:
+        ArchiveError: naming the file, the recorded env, the policies' sizes and the env's, and the envs the
+            policies do fit.
+    """
+    if archive.env is None:
+        return
+    v1 = archive.env.backend == "brax-v1"
+    table = BRAX_V1_ENV_SHAPES if v1 else ENV_SHAPES
+    expected = table.get(archive.env.name)
+    found = (archive.spec.obs_dim, archive.spec.action_dim, archive.measure_dim)
+    if expected is None or found == expected:
+        return
+    fits = sorted(name for name, shapes in table.items() if shapes == found)
+    what = f"{archive.env.name}{' (Brax v1)' if v1 else ''}"
+    raise ArchiveError(
+        f"{archive.source or 'archive'}: records env {what}, but its policies have {_describe_shapes(*found)}, "
+        f"and {what} has {_describe_shapes(*expected)} ("
+        + (f"those are the sizes of {' and '.join(fits)}: " if fits else "")
+        + "the file records the wrong env, or its policies were made for another one)"
+    )
 
 
 def _rows_finite(a: np.ndarray, chunk: int = 4096) -> np.ndarray:

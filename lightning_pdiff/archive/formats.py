@@ -22,17 +22,21 @@ from typing import Any, Literal
 
 import numpy as np
 
-from lightning_pdiff.archive.archive import DEFAULT_GRID_DIMS, Archive, ArchiveError, EnvInfo, GridSpec
+from lightning_pdiff.archive.archive import (
+    BRAX_V1_ENV_SHAPES,
+    DEFAULT_GRID_DIMS,
+    ENV_SHAPES,
+    Archive,
+    ArchiveError,
+    EnvInfo,
+    GridSpec,
+    check_env_shapes,
+)
 from lightning_pdiff.archive.native import is_native, load_archive_native
 from lightning_pdiff.archive.spec import PolicySpec
 
 #: Observation and action sizes of the Brax v1 envs PPGA's archives were made on.
-PPGA_ENV_DIMS: dict[str, tuple[int, int]] = {
-    "walker2d": (17, 6),
-    "halfcheetah": (18, 6),
-    "ant": (87, 8),
-    "humanoid": (227, 17),
-}
+PPGA_ENV_DIMS: dict[str, tuple[int, int]] = {name: (obs, act) for name, (obs, act, _) in BRAX_V1_ENV_SHAPES.items()}
 
 _PICKLE_MAGIC = b"\x80"
 #: Per-elite DataFrame columns that must be numbers (others, e.g. labels, are kept as they are).
@@ -62,16 +66,21 @@ def load_archive(
         trust_pickle: Allow unpickling (runs code from the file: only for files you trust).
         env: Env name for files that do not record it (PPGA, pyribs); overrides nothing in native files.
         backend: Backend for files that do not record it (PPGA default ``brax-v1``; pyribs default ``spring``).
-        episode_length: Episode length for files that do not record it (default 1000).
+        episode_length: Episode length for files that do not record it (default 1000); positive.
         grid_dims: Grid for files that do not record it (default: the paper's grid for ``env``).
         hidden_sizes: Hidden widths of the policies, for files that do not record them.
         nonfinite: ``"raise"`` on NaN/Inf values, or ``"drop"`` those elites with a warning.
         mmap: Memory-map native archives' parameters.
 
     Raises:
-        ArchiveError: with the file name and the problem, for anything that is not a usable archive.
+        ArchiveError: with the file name and the problem, for anything that is not a usable archive, including
+            policies whose sizes do not fit the env the file records (:func:`~lightning_pdiff.archive.archive.check_env_shapes`).
         UntrustedPickleError: a pickle without ``trust_pickle=True``.
+        ValueError: ``episode_length`` is zero or negative.
     """
+    if episode_length is not None and episode_length <= 0:
+        raise ValueError(f"episode_length: {episode_length} is not a positive number of steps (leave it out to use "
+                         "the file's, or 1000 where the file does not say)")
     p = Path(path)
     if not p.exists():
         raise ArchiveError(f"{p}: no such file" + ("" if p.is_absolute() else f" (relative to {Path.cwd()})"))
@@ -93,6 +102,7 @@ def load_archive(
         archive = _from_pickle(p, trust_pickle, hints)
     else:
         raise ArchiveError(f"{p}: unrecognised archive format (expected .safetensors, .csv or a pickle)")
+    check_env_shapes(archive)
     return archive.validate(nonfinite=nonfinite)
 
 
@@ -393,9 +403,6 @@ def _obs_dim_for_env(env: str | None, path: Path) -> int:
         raise ArchiveError(
             f"{path}: the file records no obs normaliser, so the obs size is unknown; pass env (CLI: --env)"
         )
-    from lightning_pdiff.envs import get_env_spec  # local: reading archives must not need Brax otherwise
-
-    try:
-        return get_env_spec(env).obs_dim
-    except KeyError:
-        raise ArchiveError(f"{path}: unknown env {env!r}") from None
+    if env not in ENV_SHAPES:
+        raise ArchiveError(f"{path}: unknown env {env!r} (known: {', '.join(sorted(ENV_SHAPES))})")
+    return ENV_SHAPES[env][0]

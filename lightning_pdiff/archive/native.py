@@ -163,6 +163,23 @@ def save_archive(
     return path
 
 
+def recorded_env(path: str | os.PathLike) -> EnvInfo | None:
+    """The env a native archive records (``None``: none), read from its header alone.
+
+    Raises:
+        ArchiveError: not a native archive, or a corrupt header.
+    """
+    path = Path(path)
+    meta = _read_header(path).get("__metadata__", {})
+    if meta.get("format") != FORMAT_NAME:
+        raise ArchiveError(f"{path}: a safetensors file, but not a lightning_pdiff archive (no format tag)")
+    try:
+        doc = json.loads(meta["archive"])
+        return EnvInfo.from_dict(doc["env"]) if doc.get("env") else None
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ArchiveError(f"{path}: corrupt archive header ({e})") from None
+
+
 def load_archive_native(path: str | os.PathLike, mmap: bool = True) -> Archive:
     """Read a native archive.
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from lightning_pdiff.archive.files import WriteError, write_atomic
 from lightning_pdiff.cli.options import (
+    add_env_mismatch_option,
     add_read_options,
     add_sampling_options,
     add_text_encoder_option,
@@ -53,13 +54,14 @@ def cmd_compose(args: argparse.Namespace) -> int:
         run_composition,
     )
     from lightning_pdiff.evaluation.plots import save_figure
-    from lightning_pdiff.models.loading import load_generator, model_archive
+    from lightning_pdiff.models.loading import check_env, load_generator, model_archive
 
     _check_settings(args)
     out = Path(args.out)
     refuse_existing(out / REPORT_NAME, args.overwrite)
     loaded = load_generator(args.checkpoint, text_encoder=args.text_encoder)
-    archive_path, archive = model_archive(loaded, args.archive, check_policies=False, **read_options(args))
+    archive_path, archive = model_archive(loaded, args.archive, check_policies=False,
+                                          allow_env_mismatch=args.allow_env_mismatch, **read_options(args))
     if args.labels is not None:
         from lightning_pdiff.data.datamodules import load_labels_json
 
@@ -70,6 +72,8 @@ def cmd_compose(args: argparse.Namespace) -> int:
     pool = condition_pool(archive, loaded, args.protocol, args.label_filter, args.label_exclude,
                           conditioning="text" if args.text_via_measures else None)
     env, backend = composition_env(archive, args.env, args.backend)
+    if archive.env is None or env != archive.env.name:  # --env names the env the episodes run in
+        check_env(loaded, env, "--env", args.allow_env_mismatch)
     evaluator = CompositionEvaluator(env, loaded.model.policy_spec, args.envs, args.segments, args.segment_length,
                                      backend)
     start = time.perf_counter()
@@ -147,4 +151,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_text_encoder_option(p)
     # --env/--backend name the env the episodes run in (default: the archive's), besides reading hints.
     add_read_options(p)
+    add_env_mismatch_option(p)
     p.set_defaults(func=cmd_compose)

@@ -9,7 +9,13 @@ import argparse
 import json
 from pathlib import Path
 
-from lightning_pdiff.cli.options import add_read_options, add_sampling_options, check_sampling, read_options
+from lightning_pdiff.cli.options import (
+    add_env_mismatch_option,
+    add_read_options,
+    add_sampling_options,
+    check_sampling,
+    read_options,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
     add_read_options(p)
+    add_env_mismatch_option(p)
     p.set_defaults(func=cmd_latents)
 
 
@@ -36,7 +43,8 @@ def cmd_latents(args: argparse.Namespace) -> int:
 
     check_sampling(args.num_steps, args.seed)
     loaded = load_generator(args.checkpoint)
-    archive_path, archive = model_archive(loaded, args.archive, **read_options(args))
+    archive_path, archive = model_archive(loaded, args.archive, allow_env_mismatch=args.allow_env_mismatch,
+                                          **read_options(args))
     with torch.no_grad():
         report = latent_recall(loaded.model, archive, args.guidance_scale, args.num_steps, args.seed, args.sampler)
     if args.json:

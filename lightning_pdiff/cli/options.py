@@ -69,6 +69,19 @@ def finite_float(value: str) -> float:
     return number
 
 
+def episode_steps(value: str) -> int:
+    """An ``--episode-length`` value: a positive whole number of steps (leaving the option out means the
+    archive's)."""
+    try:
+        number = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a whole number of steps") from None
+    if number <= 0:
+        raise argparse.ArgumentTypeError(
+            f"{number} is not a positive number of steps (leave the option out to use the archive's)")
+    return number
+
+
 def text_encoder_folder(value: str) -> str:
     """A ``--text-encoder`` value: an existing folder."""
     if not Path(value).is_dir():
@@ -85,7 +98,8 @@ def add_read_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trust-pickle", action="store_true", help="allow opening pickles (runs code from the file)")
     p.add_argument("--env", type=env_name, help="env name, for files that do not record it (e.g. PPGA pickles)")
     p.add_argument("--backend", help="Brax backend the elites were evaluated with, if the file does not say")
-    p.add_argument("--episode-length", type=int, help="episode length, if the file does not say")
+    p.add_argument("--episode-length", type=episode_steps,
+                   help="episode length (positive), if the file does not say")
     p.add_argument("--grid-dims", action=PositiveInts, metavar="N",
                    help="grid cells per measure, if the file does not say (after the file arguments)")
     p.add_argument("--hidden-sizes", action=PositiveInts, default=[128, 128], metavar="H",
@@ -126,6 +140,13 @@ def add_text_encoder_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--text-encoder", type=text_encoder_folder, metavar="DIR",
                    help="text models: rebuild the encoder from this save_pretrained folder instead of the files "
                    "the checkpoint carries (or, for older checkpoints, the encoder it names); never downloads")
+
+
+def add_env_mismatch_option(p: argparse.ArgumentParser) -> None:
+    """``--allow-env-mismatch`` of the commands that run a checkpoint with an archive or an ``--env``."""
+    p.add_argument("--allow-env-mismatch", action="store_true",
+                   help="go on (with a warning) when the archive or --env is of another env than the one the "
+                   "checkpoint was trained on; by default that is refused")
 
 
 def add_sampling_options(p: argparse.ArgumentParser) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 from lightning_pdiff.archive.files import WriteError, write_atomic
 from lightning_pdiff.cli import interrupt
 from lightning_pdiff.cli.options import (
+    add_env_mismatch_option,
     add_read_options,
     add_sampling_options,
     add_text_encoder_option,
@@ -85,6 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_sampling_options(p)
     _add_rollout_options(p)
     add_read_options(p)
+    add_env_mismatch_option(p)
     p.set_defaults(func=cmd_reconstruct)
 
     b = sub.add_parser(
@@ -227,7 +229,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     check_sampling(args.num_steps)
     settings = _settings(args)
     loaded = load_model(args.checkpoint, text_encoder=args.text_encoder)
-    archive_path, archive = model_archive(loaded, args.archive, **read_options(args))
+    archive_path, archive = model_archive(loaded, args.archive, allow_env_mismatch=args.allow_env_mismatch,
+                                          **read_options(args))
     model = loaded.model
     if args.labels is not None:
         archive.labels = load_labels_json(args.labels, len(archive))

@@ -18,11 +18,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lightning_pdiff.cli.options import (
+    add_env_mismatch_option,
     add_sampling_options,
     add_text_encoder_option,
     add_text_via_measures_option,
     check_sampling,
     env_name,
+    episode_steps,
     finite_float,
     refuse_existing,
     text_via_measures,
@@ -71,8 +73,6 @@ def _via_measures(args: argparse.Namespace, loaded: Any, archive: Archive | None
 
 def _check_args(args: argparse.Namespace) -> None:
     check_sampling(args.num_steps, args.seed)
-    if args.episode_length is not None and args.episode_length <= 0:
-        raise ValueError(f"--episode-length must be positive, got {args.episode_length}")
     if args.render is not None and Path(args.render).resolve() == Path(args.out).resolve():
         raise ValueError("--render and --out name the same file")
 
@@ -102,7 +102,8 @@ def cmd_sample(args: argparse.Namespace) -> int:
         condition = _via_measures(args, loaded, archive, why_no_archive)
     else:
         condition = policy_condition(loaded, args.measures, args.text)
-    env = model_env(loaded, archive, why_no_archive, args.env, args.backend, args.episode_length)
+    env = model_env(loaded, archive, why_no_archive, args.env, args.backend, args.episode_length,
+                    allow_env_mismatch=args.allow_env_mismatch)
     if args.render is not None:
         check_backend(env["backend"])  # Brax v1 or an unknown backend cannot be replayed
     if "measures" in condition:
@@ -140,5 +141,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--render", metavar="HTML", help="also roll one episode in Brax and write its HTML replay")
     p.add_argument("--env", type=env_name, help="env name (default: the training archive's)")
     p.add_argument("--backend", help="Brax backend (default: the training archive's)")
-    p.add_argument("--episode-length", type=int, help="episode length (default: the training archive's)")
+    p.add_argument("--episode-length", type=episode_steps,
+                   help="episode length, a positive number of steps (default: the training archive's)")
+    add_env_mismatch_option(p)
     p.set_defaults(func=cmd_sample)

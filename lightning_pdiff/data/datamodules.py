@@ -207,7 +207,8 @@ class ArchiveDataModule(L.LightningDataModule):
             )
         self.save_hyperparameters()
         #: Where the archive was read from, saved in the models' checkpoints: the path as given (relative to the
-        #: folder training ran in) and the absolute path, so a checkpoint finds its archive from any folder.
+        #: folder training ran in) and the absolute path, so a checkpoint finds its archive from any folder; and
+        #: the env the archive records (``"env"``, absent when it records none).
         self.archive_record: dict[str, str] = {
             "path": str(archive_path),
             "absolute": str(Path(archive_path).resolve()),
@@ -219,6 +220,9 @@ class ArchiveDataModule(L.LightningDataModule):
         self.archive = load_archive(
             archive_path, trust_pickle=trust_pickle, nonfinite=nonfinite, env=env, grid_dims=grid_dims
         )
+        if self.archive.env is not None:
+            # The env the model is trained for: the evaluation commands refuse an archive of another env.
+            self.archive_record["env"] = self.archive.env.name
         if labels_path is not None:
             self.archive.labels = load_labels_json(labels_path, len(self.archive))
         n = len(self.archive)

@@ -20,8 +20,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from lightning_pdiff.archive.archive import QD_OFFSETS_PER_STEP, Archive, ArchiveError
-from lightning_pdiff.platform import EnvBuildError, install_hint
+from lightning_pdiff.archive.archive import ENV_SHAPES, QD_OFFSETS_PER_STEP, Archive, ArchiveError
+from lightning_pdiff.platform import EnvBuildError, check_xla_flags, install_hint
 
 #: Brax pipelines whose state has a ``Contact`` with ``link_idx``/``dist`` that the feet measure can read.
 CONTACT_BACKENDS: tuple[str, ...] = ("spring", "generalized", "positional")
@@ -59,19 +59,21 @@ class LocomotionEnvSpec:
         return len(self.feet)
 
 
-# Values checked against brax 0.14.2 by tests/test_envs.py (built env sizes and link names).
+#: Feet links and their names of each env. Ant's lower legs are unnamed in Brax's MJCF; they are the children of
+#: the aux_1..aux_4 hip links.
+_FEET: dict[str, tuple[tuple[int, ...], tuple[str, ...]]] = {
+    "walker2d": ((3, 6), ("foot", "foot_left")),
+    "halfcheetah": ((3, 6), ("bfoot", "ffoot")),
+    "hopper": ((3,), ("foot",)),
+    "humanoid": ((4, 6), ("right_shin", "left_shin")),
+    "ant": ((2, 4, 6, 8), ("", "", "", "")),
+}
+
+# Observation and action sizes from the archive package's table (archives are checked against it on read without
+# Brax); sizes and link names are checked against brax 0.14.2 by tests/test_envs.py.
 ENV_SPECS: dict[str, LocomotionEnvSpec] = {
-    spec.name: spec
-    for spec in (
-        LocomotionEnvSpec("walker2d", (3, 6), ("foot", "foot_left"), 17, 6, QD_OFFSETS_PER_STEP["walker2d"]),
-        LocomotionEnvSpec("halfcheetah", (3, 6), ("bfoot", "ffoot"), 17, 6, QD_OFFSETS_PER_STEP["halfcheetah"]),
-        LocomotionEnvSpec("hopper", (3,), ("foot",), 11, 3, QD_OFFSETS_PER_STEP["hopper"]),
-        LocomotionEnvSpec(
-            "humanoid", (4, 6), ("right_shin", "left_shin"), 244, 17, QD_OFFSETS_PER_STEP["humanoid"]
-        ),
-        # Ant's lower legs are unnamed in Brax's MJCF; they are the children of the aux_1..aux_4 hip links.
-        LocomotionEnvSpec("ant", (2, 4, 6, 8), ("", "", "", ""), 27, 8, QD_OFFSETS_PER_STEP["ant"]),
-    )
+    name: LocomotionEnvSpec(name, feet, names, ENV_SHAPES[name][0], ENV_SHAPES[name][1], QD_OFFSETS_PER_STEP[name])
+    for name, (feet, names) in _FEET.items()
 }
 
 
@@ -120,11 +122,14 @@ def import_brax_envs() -> Any:
 
     Raises:
         EnvBuildError: brax (or mujoco, jax under it) cannot be imported; the message names the versions.
+        XlaFlagsError: ``XLA_FLAGS`` caps XLA at an instruction set it does not know (checked first, before Brax
+            or JAX compiles anything).
     """
     import contextlib
     import io
     import sys
 
+    check_xla_flags()
     captured = io.StringIO()
     try:
         with contextlib.redirect_stdout(captured):
@@ -175,6 +180,7 @@ class LocomotionEnv:
         allow_contactless: bool = False,
         **brax_kwargs: Any,
     ) -> None:
+        check_xla_flags()  # before Brax or JAX starts: XLA would ignore a cap it does not know
         # Imported here so importing this module (e.g. for ENV_SPECS) does not load Brax's physics stack.
         brax_envs = import_brax_envs()
 

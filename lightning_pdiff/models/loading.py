@@ -5,6 +5,12 @@ read with ``torch.load(weights_only=True)`` (no code from the file runs), its cl
 hyperparameters LightningCLI records (``_class_path``) and must be one of this package's models, and every
 weight is checked to be finite before the model is built.
 
+The env a model was trained for (:meth:`LoadedModel.trained_env`) is the one its checkpoint records (the env of
+the training archive, ``checkpoint["archive"]["env"]``). A checkpoint that predates that record falls back to the
+env its training archive records, where that file is found and is a native archive, then to the env its data module
+was given; when none of these is known, nothing is refused and the archive's env is used. The commands refuse an
+archive or ``--env`` of another env (:func:`check_env`) unless told ``--allow-env-mismatch``.
+
 The checkpoint-safety functions themselves live in :mod:`lightning_pdiff.models.checkpoints`, below both
 LightningModules (which use them too); they are re-exported here.
 """
@@ -13,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import sys
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -38,10 +45,12 @@ if TYPE_CHECKING:
 __all__ = [  # the checkpoint-safety names, re-exported for the imports that know them from here
     "REFITTED_BUFFERS",
     "CheckpointError",
+    "EnvMismatchError",
     "LoadedModel",
     "MODEL_CLASSES",
     "check_checkpoint_finite",
     "check_conditions",
+    "check_env",
     "check_finite",
     "load_generator",
     "load_model",
@@ -62,6 +71,15 @@ MODEL_CLASSES: dict[str, type] = {
 }
 
 
+#: The option that makes the commands go on with an archive (or ``--env``) of another env than the model's.
+ALLOW_ENV_MISMATCH = "--allow-env-mismatch"
+
+
+class EnvMismatchError(ValueError):
+    """An archive or ``--env`` of another env than the one a model was trained for (the message names both files
+    and both envs)."""
+
+
 @dataclasses.dataclass
 class LoadedModel:
     """A model restored from a checkpoint, in eval mode on the requested device.
@@ -74,6 +92,8 @@ class LoadedModel:
             a relative path is relative to the folder training ran in.
         epoch: Training epoch the checkpoint was written at.
         archive_absolute: The same archive's absolute path, recorded beside it (``None`` in older checkpoints).
+        env: The env the training archive records, recorded beside it (``None`` in older checkpoints).
+        datamodule_env: The env the data module was given for files that do not record one (``None`` if none).
     """
 
     model: VAEModule | LatentDiffusionModule
@@ -82,6 +102,8 @@ class LoadedModel:
     archive_path: str | None
     epoch: int | None
     archive_absolute: str | None = None
+    env: str | None = None
+    datamodule_env: str | None = None
 
     @property
     def conditioning(self) -> str | None:
@@ -114,6 +136,30 @@ class LoadedModel:
             + (": " + ", ".join(looked) if looked else "")
             + " (pass --archive PATH to use a copy of it)"
         )
+
+    def trained_env(self) -> tuple[str | None, str]:
+        """``(env, how it is known)``: the env the model was trained for, as the checkpoint records it; for older
+        checkpoints, as the training archive records it (a native file found from here, its header only), else the
+        env the data module was given. ``(None, "")`` when none of these says."""
+        from lightning_pdiff.archive import ArchiveError
+        from lightning_pdiff.archive.native import is_native, recorded_env
+
+        if self.env is not None:
+            return self.env, "the env the checkpoint records"
+        try:
+            path = self.training_archive()
+        except (CheckpointError, FileNotFoundError):
+            path = None
+        if path is not None and is_native(path):
+            try:
+                info = recorded_env(path)
+            except (ArchiveError, OSError):
+                info = None
+            if info is not None:
+                return info.name, f"the env its training archive {path} records"
+        if self.datamodule_env is not None:
+            return self.datamodule_env, "the env its data module was given"
+        return None, ""
 
 
 def _model_class(path: Path, hparams: dict[str, Any]) -> type:
@@ -254,8 +300,11 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu",
     record = ckpt.get("archive")
     absolute = None
     # The absolute path belongs to the relative one it was recorded beside.
+    env = None
     if isinstance(record, Mapping) and archive is not None and record.get("path") == str(archive):
         absolute = record.get("absolute") if isinstance(record.get("absolute"), str) else None
+        env = record.get("env") if isinstance(record.get("env"), str) else None
+    given_env = data.get("env")
     return LoadedModel(
         model=model,
         path=path,
@@ -263,6 +312,8 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu",
         archive_path=None if archive is None else str(archive),
         epoch=ckpt.get("epoch"),
         archive_absolute=absolute,
+        env=env,
+        datamodule_env=given_env if isinstance(given_env, str) else None,
     )
 
 
@@ -284,7 +335,7 @@ def load_generator(path: str | Path, map_location: str | torch.device = "cpu",
 
 # ------------------------------------------------------------------------------- the archive a model runs on
 def model_archive(loaded: LoadedModel, path: str | None = None, check_policies: bool = True,
-                  **read_options: Any) -> tuple[str, Archive]:
+                  allow_env_mismatch: bool = False, **read_options: Any) -> tuple[str, Archive]:
     """``(path, archive)``: ``path``, else the archive the checkpoint was trained on
     (:meth:`LoadedModel.training_archive`), read with ``read_options`` (:func:`~lightning_pdiff.archive.load_archive`
     arguments).
@@ -293,17 +344,21 @@ def model_archive(loaded: LoadedModel, path: str | None = None, check_policies: 
         loaded: The model.
         path: Another archive to use (``--archive``).
         check_policies: Refuse an archive whose policies are not the ones the model makes.
+        allow_env_mismatch: Warn instead of refusing an archive of another env than the model's (:func:`check_env`).
 
     Raises:
         CheckpointError: ``path`` is not given and the checkpoint records no archive.
         FileNotFoundError: the recorded archive is not found.
         ArchiveError: the archive cannot be read.
+        EnvMismatchError: the archive records another env than the model was trained for.
         ValueError: other policies than the model's.
     """
     from lightning_pdiff.archive import load_archive
 
     path = path or loaded.training_archive()
     archive = load_archive(path, **read_options)
+    if archive.env is not None:
+        check_env(loaded, archive.env.name, path, allow_env_mismatch)
     spec = loaded.model.policy_spec
     if check_policies and spec != archive.spec:
         raise ValueError(
@@ -330,6 +385,34 @@ def training_archive_if_readable(loaded: LoadedModel) -> tuple[Archive | None, s
         return None, f"its training archive cannot be read: {e}"
 
 
+def check_env(loaded: LoadedModel, env: str, source: str, allow_mismatch: bool = False) -> None:
+    """Refuse to run ``loaded`` in ``env`` when it was trained for another env (:meth:`LoadedModel.trained_env`);
+    nothing is refused when that env is not known (a checkpoint that records none, whose training archive is gone).
+
+    Args:
+        loaded: The model.
+        env: The env it would run in.
+        source: Where ``env`` comes from, for the message: an archive file, or ``"--env"``.
+        allow_mismatch: Go on with a warning on stderr instead (``--allow-env-mismatch``).
+
+    Raises:
+        EnvMismatchError: one line naming the archive (or ``--env``), the checkpoint and both envs.
+    """
+    trained, how = loaded.trained_env()
+    if trained is None or env == trained:
+        return
+    if source == "--env":
+        problem = f"--env {env}: the checkpoint {loaded.path} was trained on {trained} ({how}"
+        fix = f"pass --env {trained} or leave --env out"
+    else:
+        problem = f"{source}: records env {env}, but the checkpoint {loaded.path} was trained on {trained} ({how}"
+        fix = f"pass an archive of {trained}"
+    if not allow_mismatch:
+        raise EnvMismatchError(f"{problem}; {fix}, or {ALLOW_ENV_MISMATCH} to run its policies in {env} anyway)")
+    print(f"pdiff: warning: {problem}); going on in {env} because of {ALLOW_ENV_MISMATCH}: the model's policies were "
+          f"made for {trained}, so what they do in {env} says little about the model", file=sys.stderr)
+
+
 def check_conditions(loaded: LoadedModel, archive: Archive, where: str) -> None:
     """Refuse an archive whose elites a diffusion model cannot be conditioned on: no labels for a text model,
     another number of measures for a measure model (``where`` names the archive in the message)."""
@@ -341,12 +424,16 @@ def check_conditions(loaded: LoadedModel, archive: Archive, where: str) -> None:
 
 
 def model_env(loaded: LoadedModel, archive: Archive | None, why_no_archive: str = "", name: str | None = None,
-              backend: str | None = None, episode_length: int | None = None) -> dict[str, Any]:
+              backend: str | None = None, episode_length: int | None = None,
+              allow_env_mismatch: bool = False) -> dict[str, Any]:
     """The env a model's policies run in, ``{"name", "backend", "episode_length"}``: the arguments where given,
     else what the training ``archive`` records (``None``: not available, for the reason ``why_no_archive``).
 
     Raises:
-        ValueError: no env given or recorded, an unknown env, or one the model's policies do not fit.
+        EnvMismatchError: ``name``, or the env the training archive records, is not the one the model was trained
+            for (:func:`check_env`; with ``allow_env_mismatch`` a warning instead).
+        ValueError: no env given or recorded, an unknown env, or one the model's policies do not fit, or an
+            ``episode_length`` that is not positive.
     """
     from lightning_pdiff.envs import ENV_SPECS
     from lightning_pdiff.envs.locomotion import BRAX_V1
@@ -358,8 +445,14 @@ def model_env(loaded: LoadedModel, archive: Archive | None, why_no_archive: str 
         raise ValueError(f"{loaded.path}: the env is unknown ({reason}): pass --env (one of {sorted(ENV_SPECS)})")
     if name not in ENV_SPECS:
         raise ValueError(f"unknown env {name!r}; known: {sorted(ENV_SPECS)}")
+    given = archive is None or archive.env is None or name != archive.env.name
+    check_env(loaded, name, "--env" if given else str(archive.source), allow_env_mismatch)
+    if episode_length is not None and episode_length <= 0:
+        raise ValueError(f"--episode-length: {episode_length} is not a positive number of steps (leave it out to use "
+                         "the training archive's)")
     backend = backend or (recorded.backend if recorded else "spring")
-    episode_length = episode_length or (recorded.episode_length if recorded else 1000)
+    if episode_length is None:
+        episode_length = recorded.episode_length if recorded else 1000
     spec = loaded.model.policy_spec
     env_spec = ENV_SPECS[name]
     # ENV_SPECS hold current Brax's sizes; Brax v1 (PPGA archives) had other observations, so no check there.

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lightning_pdiff.archive.archive import Archive, EnvInfo, GridSpec
+from lightning_pdiff.archive.archive import ENV_SHAPES, Archive, EnvInfo, GridSpec
 from lightning_pdiff.archive.spec import PolicySpec
 
 
@@ -37,7 +37,7 @@ def make_archive(
     spec: PolicySpec | None = None,
     grid_dims: Sequence[int] = (10, 10),
     seed: int = 0,
-    env: str = "walker2d",
+    env: str | None = "walker2d",
     backend: str = "spring",
     episode_length: int = 1000,
     perturb: float = 0.05,
@@ -48,8 +48,14 @@ def make_archive(
     Policies come from a few PPGA-initialised parent actors perturbed with Gaussian noise (so the archive has
     the low-dimensional structure of real ones), measures are spread over distinct cells, objectives and
     normalisers are random but plausible.
+
+    ``env`` is the env the archive records (``None``: none). The default, walker2d, is recorded only when the
+    policies and the grid have walker2d's sizes: an archive's env must fit its policies (it is checked on read), and
+    a tiny test policy fits no env.
     """
     spec = spec or PolicySpec(obs_dim=17, action_dim=6)
+    if env == "walker2d" and (spec.obs_dim, spec.action_dim, len(grid_dims)) != ENV_SHAPES["walker2d"]:
+        env = None
     grid = GridSpec.unit(grid_dims)
     if n > grid.num_cells:
         raise ValueError(f"{n} elites do not fit {grid.num_cells} cells")
@@ -82,7 +88,7 @@ def make_archive(
         obs_var=obs_var,
         spec=spec,
         grid=grid,
-        env=EnvInfo(env, backend, episode_length),
+        env=None if env is None else EnvInfo(env, backend, episode_length),
         traj_lengths=traj,
         labels=text,
         metadata={"fixture_seed": seed},
