@@ -125,9 +125,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         print(f"  PCA-k action_rel_error             {act}")
         print(f"  tail: {r['tail_share']:.3f} of the variance past component {r['tail_from']}; eigenvalue ratio "
               f"{r['tail_ratio']:.2f} over it, against {r['noise_ratio']:.2f} for independent noise of that shape", flush=True)
+    from lightning_pdiff.archive.files import write_atomic
+
     out = Path(ns.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "spectrum.json").write_text(json.dumps(results, indent=1))
+    write_atomic(out / "spectrum.json", json.dumps(results, indent=1))
     _plot(results, out / "spectrum.png")
     return results
 
@@ -156,7 +157,9 @@ def _plot(results: list[dict[str, Any]], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from lightning_pdiff.evaluation.plots import save_figure
+
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

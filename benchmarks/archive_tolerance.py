@@ -199,6 +199,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     ns = p.parse_args(argv)
 
     from lightning_pdiff.archive import load_archive
+    from lightning_pdiff.archive.files import write_atomic
     from lightning_pdiff.evaluation.fidelity import RolloutSettings
     from lightning_pdiff.evaluation.rollout_cache import RolloutCache, default_cache_dir
 
@@ -223,7 +224,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     def write_report() -> None:
         report = {"archive": str(ns.archive), "elites": len(archive), "episode_length": archive.env.episode_length,
                   "episodes": ns.episodes, "seed": ns.seed, "pca_components": ns.pca_components, "rows": rows}
-        report_path.write_text(json.dumps(report, indent=1))
+        write_atomic(report_path, json.dumps(report, indent=1))
 
     makers = dict(jobs)
     for row in rows:  # yardsticks added since a row was computed
@@ -307,7 +308,9 @@ def _plot(rows: list[dict[str, Any]], archive: Any, path: Path) -> None:
     fig.suptitle(f"{Path(str(archive.metadata.get('name', ''))).name or archive.env.name}: {len(archive)} elites, "
                  f"T={archive.env.episode_length}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from lightning_pdiff.evaluation.plots import save_figure
+
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 FIELDS = ("elites", "coverage", "qd_score", "objective_mean", "alive_share")
 
@@ -64,8 +63,9 @@ def main(args: Sequence[str] | None = None) -> dict[str, float]:
                 ax.set_xlabel("evaluations")
         axes[0].legend()
         fig.tight_layout()
-        Path(ns.plot).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(ns.plot, dpi=110)
+        from lightning_pdiff.evaluation.plots import save_figure
+
+        save_figure(fig, ns.plot, dpi=110)
         print(f"wrote {ns.plot}")
     names = list(runs)
     ratios = {}

@@ -50,6 +50,9 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
+#: The environment each part starts with: this process's own at start, before importing lightning_pdiff (to write
+#: its JSON) set XLA_PYTHON_CLIENT_PREALLOCATE here, so that the env part sees whether the package sets it itself.
+START_ENV = dict(os.environ)
 
 PARTS = ("env", "tests", "train", "evaluator", "fit")
 #: Parts that only make sense on a CUDA GPU (run at toy sizes on CPU with --smoke).
@@ -72,10 +75,10 @@ class PartResult:
         self.data: dict[str, Any] = {}
 
     def __setitem__(self, key: str, value: Any) -> None:
+        from lightning_pdiff.archive.files import write_atomic
+
         self.data[key] = value
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.data, indent=1, default=str))
-        tmp.replace(self.path)
+        write_atomic(self.path, json.dumps(self.data, indent=1, default=str))
 
     def __getitem__(self, key: str) -> Any:
         return self.data[key]
@@ -422,9 +425,9 @@ def _fit_config(kind: str, work: Path, accelerator: str, smoke: bool, vae_ckpt: 
                          "val_fraction": 0.1}
     # `rollout`: the shared RolloutEvaluation of every fit (lightning_pdiff/cli/lightning.py).
     cfg = {"seed_everything": 0, "model": model, "data": data, "trainer": trainer, "rollout": rollout}
-    path = work / f"{kind}.yaml"
-    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
-    return path
+    from lightning_pdiff.archive.files import write_atomic
+
+    return write_atomic(work / f"{kind}.yaml", yaml.safe_dump(cfg, sort_keys=False))
 
 
 def part_fit(res: PartResult, ns: argparse.Namespace) -> None:
@@ -498,8 +501,10 @@ def drive(ns: argparse.Namespace) -> dict[str, Any]:
     }
 
     def save() -> None:
+        from lightning_pdiff.archive.files import write_atomic
+
         report["wall_s"] = time.monotonic() - t0
-        out.write_text(json.dumps(report, indent=1, default=str))
+        write_atomic(out, json.dumps(report, indent=1, default=str))
 
     save()
     parts = [p for p in PARTS if p in ns.parts]
@@ -525,7 +530,8 @@ def drive(ns: argparse.Namespace) -> dict[str, Any]:
         ts = time.monotonic()
         with open(log, "w") as f:
             try:
-                proc = subprocess.run(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT, timeout=limit)
+                proc = subprocess.run(cmd, cwd=REPO, env=START_ENV, stdout=f, stderr=subprocess.STDOUT,
+                                      timeout=limit)
                 rc: int | None = proc.returncode
             except subprocess.TimeoutExpired:
                 rc = None

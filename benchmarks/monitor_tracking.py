@@ -126,8 +126,9 @@ def _plot(result: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle("checkpoints (run@epoch) scored on every elite, against what their runs logged", fontsize=9)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    from lightning_pdiff.evaluation.plots import save_figure
+
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

@@ -98,8 +98,10 @@ def main(argv: list[str] | None = None) -> Path:
                   f"median {e['median']:.2e} p90 {e['p90']:.2e} p99 {e['p99']:.3f} max {e['max']:.3f}  measure "
                   f"median {m['median']:.4f} p99 {m['p99']:.3f} max {m['max']:.3f}  cell kept {r['cell_kept']:.3f}  "
                   f"alive {r['alive_at_end']:.3f}  ({r['seconds']} s)", flush=True)
+    from lightning_pdiff.archive.files import write_atomic
+
     report = out / "report.json"
-    report.write_text(json.dumps({"rows": rows}, indent=1))
+    write_atomic(report, json.dumps({"rows": rows}, indent=1))
     _plot(rows, out / "replay_tolerance.png")
     print(report)
     return report
@@ -128,7 +130,9 @@ def _plot(rows: list[dict], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from lightning_pdiff.evaluation.plots import save_figure
+
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

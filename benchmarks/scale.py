@@ -275,8 +275,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
             import runpy
 
             runpy.run_path(str(ns.child_setup))
+        from lightning_pdiff.archive.files import write_atomic
+
         res = child(ns)
-        Path(ns.child_out).write_text(json.dumps(res))
+        write_atomic(ns.child_out, json.dumps(res))
         return {}
 
     import torch
@@ -364,9 +366,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     print("  peak private RSS by phase (MB): " + "; ".join(
         f"{k} " + " / ".join(f"{results[n][k]['private_mb']:.0f}" for n in sizes) for k in phases))
     if ns.json is not None:
-        ns.json.parent.mkdir(parents=True, exist_ok=True)
-        ns.json.write_text(json.dumps({"sizes": sizes, "results": {str(n): results[n] for n in sizes},
-                                       "growth": growth}, indent=1))
+        from lightning_pdiff.archive.files import write_atomic
+
+        write_atomic(ns.json, json.dumps({"sizes": sizes, "results": {str(n): results[n] for n in sizes},
+                                          "growth": growth}, indent=1))
     wall_worst = max(growth[k] for k in EPOCH_KEYS if k in growth)
     cpu_worst = max(growth[k + "_cpu"] for k in EPOCH_KEYS if k in growth)
     worst = cpu_worst if ns.growth_clock == "cpu" else wall_worst

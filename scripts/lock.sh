@@ -13,7 +13,7 @@ py="$work/venv/bin/python"
 pip=("$py" -m pip --disable-pip-version-check)
 "${pip[@]}" install --quiet --upgrade pip
 "${pip[@]}" install --quiet "$TORCH"
-"${pip[@]}" install --quiet -e ".[test]"
+"${pip[@]}" install --quiet -e ".[test,docs]"
 "${pip[@]}" check
 lock="$work/requirements.lock"
 {
@@ -23,5 +23,7 @@ lock="$work/requirements.lock"
 } > "$lock"
 echo "lock.sh: running the suite in $work/venv against the candidate lock"
 PDIFF_LOCK="$lock" "$py" -m pytest -q -p no:cacheprovider "$@"
-cp "$lock" requirements.lock
+# Copied next to the lock and renamed over it: a full disk leaves the old lock whole.
+cp "$lock" requirements.lock.new || { rm -f requirements.lock.new; exit 1; }
+mv -f requirements.lock.new requirements.lock
 echo "lock.sh: wrote requirements.lock ($(grep -c '==' requirements.lock) packages); git diff requirements.lock"

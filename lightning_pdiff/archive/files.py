@@ -1,11 +1,21 @@
 """Writing result files safely: whole or not at all, with the permissions a plain ``open()`` gives, and with a
 one-line error that names the destination.
 
-Every file this package writes (archives, policy files, reports, labels) goes to a temporary file next to the
-destination, which is then renamed over it: a crash, a full disk or a read-only folder never leaves half a file,
-and never harms the file that was there before. :func:`check_destination` refuses, before any work starts, the
-destinations that could only fail at the end (an existing file without ``overwrite``, a directory, a folder that
-cannot be written).
+Every file this project writes (archives, policy files, reports, figures, labels, rollout-cache entries,
+training checkpoints, benchmark results) goes through :func:`atomic_writer` or :func:`write_atomic`: to a
+temporary file next to the destination, which is then renamed over it. A crash, a full disk or a read-only
+folder never leaves half a file, and never harms the file that was there before. A figure is drawn onto an
+:func:`atomic_writer` handle (``lightning_pdiff.evaluation.plots.save_figure``); a checkpoint of ``pdiff fit``
+is saved by ``lightning_pdiff.cli.lightning.AtomicCheckpointIO``.
+
+Exempt, because they are streams that grow while a run goes on rather than files written once: TensorBoard
+event files (appended by their writer), the JSON-lines probe log and the per-part subprocess logs of the GPU
+benchmark. A reader of a stream that stopped early sees its complete records so far. ``tests/test_atomic_writes.py``
+checks the source tree for any other write.
+
+:func:`check_destination` refuses, before any work starts, the destinations that could only fail at the end (an
+existing file without ``overwrite``, a directory, a folder that cannot be written). :func:`folder_problem` tells
+whether files can be written in a folder at all (the caches check theirs with it).
 """
 
 from __future__ import annotations
@@ -82,6 +92,35 @@ def check_destination(path: str | os.PathLike, overwrite: bool = False) -> None:
         raise WriteError(path, OSError(errno.EACCES, f"the folder {folder} is not writable (read-only or not yours)"))
 
 
+def folder_problem(folder: str | os.PathLike, create: bool = True) -> OSError | None:
+    """Why files cannot be written in ``folder``, or ``None`` if they can.
+
+    With ``create`` the folder is made (with its parents) and a temporary file is created in it and removed
+    again: the one check that also sees a read-only file system, a full quota or a foreign owner. Without it
+    nothing is created: an existing folder is tested the same way, a missing one by its nearest existing
+    ancestor's permissions.
+    """
+    folder = Path(folder)
+    try:
+        if folder.exists() and not folder.is_dir():
+            return NotADirectoryError(errno.ENOTDIR, "it is a file, not a folder", str(folder))
+        if not folder.exists():
+            if not create:
+                ancestor = _existing_ancestor(folder / "x")
+                if not ancestor.is_dir():
+                    return NotADirectoryError(errno.ENOTDIR, f"{ancestor} is a file, not a folder", str(folder))
+                if not os.access(ancestor, os.W_OK | os.X_OK):
+                    return PermissionError(errno.EACCES, f"{ancestor} is not writable", str(folder))
+                return None
+            folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        return e
+    return None
+
+
 @contextlib.contextmanager
 def atomic_writer(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary file next to ``path``; when the block ends without error, give it the usual permissions
@@ -109,8 +148,8 @@ def atomic_writer(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]
         raise
 
 
-def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
-    """Write ``data`` (bytes, or text as UTF-8) to ``path`` through :func:`atomic_writer`; returns the path."""
+def write_atomic(path: str | os.PathLike, data: bytes | bytearray | memoryview | str) -> Path:
+    """Write ``data`` (bytes-like, or text as UTF-8) to ``path`` through :func:`atomic_writer`; returns the path."""
     with atomic_writer(path, "wb") as f:
         f.write(data.encode("utf-8") if isinstance(data, str) else data)
     return Path(path)

@@ -1,7 +1,10 @@
-"""``pdiff doctor``: the versions that decide what a run computes, and whether Brax builds an env here.
+"""``pdiff doctor``: the versions that decide what a run computes, whether Brax builds an env here, and whether
+the caches can be written.
 
 A broken install (e.g. a mujoco release that brax does not support) otherwise shows up minutes into a run as a
-JAX traceback; this says it in a second, with the fix.
+JAX traceback; this says it in a second, with the fix. The cache folders (JAX's compile cache, the evaluation's
+rollout cache) are checked without creating anything: one that cannot be written is a warning (the commands go
+on without it, only slower), ``PDIFF_JAX_CACHE`` naming a regular file an error (the rollout commands refuse it).
 """
 
 from __future__ import annotations
@@ -49,6 +52,32 @@ def check_env(name: str = "walker2d") -> str | None:
     return None
 
 
+def check_caches() -> dict[str, dict]:
+    """``{cache: {"path", "problem", "fatal"}}`` for the JAX compile cache and the default rollout cache.
+
+    ``path`` is ``None`` for a cache turned off; ``problem`` is the one-line warning or error, ``None`` when the
+    folder can be written (or made); ``fatal`` marks a setting the commands refuse.
+    """
+    from lightning_pdiff.archive.files import folder_problem
+    from lightning_pdiff.evaluation import compile_cache, rollout_cache
+
+    out: dict[str, dict] = {}
+    try:
+        jax_dir = compile_cache.chosen_cache_dir()
+    except ValueError as e:
+        out["jax_compile"] = {"path": os.environ.get(compile_cache.CACHE_ENV_VAR), "problem": str(e), "fatal": True}
+    else:
+        problem = None if jax_dir is None else compile_cache.cache_problem(jax_dir, create=False)
+        out["jax_compile"] = {"path": None if jax_dir is None else str(jax_dir), "problem": problem, "fatal": False}
+    rollouts = rollout_cache.default_cache_dir()
+    error = folder_problem(rollouts, create=False)
+    problem = None if error is None else (
+        f"rollout cache {rollouts}: cannot write it ({error.strerror or error}); evaluations roll the archive out "
+        f"again every time ({rollout_cache.ADVICE})")
+    out["rollouts"] = {"path": str(rollouts), "problem": problem, "fatal": False}
+    return out
+
+
 def report(check_brax: bool = True) -> dict:
     from lightning_pdiff import __version__
     from lightning_pdiff.platform import platform_info
@@ -62,6 +91,7 @@ def report(check_brax: bool = True) -> dict:
             for name, version in info["packages"].items()
             if locked.get(normalise(name)) not in (None, version)
         }
+    out["caches"] = check_caches()
     if check_brax:
         problem = check_env()
         out["brax_env_builds"] = problem is None
@@ -82,14 +112,23 @@ def cmd_doctor(args: argparse.Namespace) -> int:
             print(f"  {name:13s} {version or 'not installed'}{flag}")
         if "brax_env_builds" in out:
             print("  brax env      " + ("builds (walker2d, spring)" if out["brax_env_builds"] else "DOES NOT BUILD"))
+        for name, label in (("jax_compile", "jax cache"), ("rollouts", "rollout cache")):
+            cache = out["caches"][name]
+            state = "off" if cache["path"] is None else "NOT USABLE" if cache["problem"] else "writable"
+            print(f"  {label:13s} {cache['path'] or ''}{' ' if cache['path'] else ''}({state})")
     ok = out.get("brax_env_builds", True)
     if not ok:
         print(f"pdiff: error: {out['brax_problem']}", file=sys.stderr)
+    for cache in out["caches"].values():
+        if cache["problem"]:
+            print(f"pdiff: {'error' if cache['fatal'] else 'warning'}: {cache['problem']}", file=sys.stderr)
+            ok = ok and not cache["fatal"]
     return 0 if ok else 2
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("doctor", help="print the versions that matter and check that a Brax env builds")
+    p = sub.add_parser("doctor", help="print the versions that matter, check that a Brax env builds and that the "
+                       "caches can be written")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-brax", action="store_true", help="skip building a Brax env (versions only)")
     p.set_defaults(func=cmd_doctor)

@@ -25,6 +25,9 @@ on their own. ``trainer.callbacks`` (default: a LearningRateMonitor) holds anyth
 With stdout not a terminal (a log file, a batch job), the progress bar is replaced by plain lines
 (:class:`lightning_pdiff.cli.progress.PlainProgress`); ``PDIFF_PROGRESS=bar`` keeps the bar anyway.
 
+Checkpoints are written atomically (:class:`AtomicCheckpointIO`, unless ``trainer.plugins`` or the strategy names
+another CheckpointIO): a full disk or a crash mid-save leaves the previous ``last.ckpt`` whole.
+
 Configs use omegaconf interpolation (``${...}``) within a file; the resolved config is saved in the log folder
 as ``config.yaml``.
 """
@@ -40,8 +43,10 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.fabric.plugins import CheckpointIO, TorchCheckpointIO
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, ProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.strategies import Strategy
 
 from lightning_pdiff.callbacks import RolloutEvaluation
 from lightning_pdiff.cli.interrupt_fit import FitInterruptNote
@@ -77,6 +82,30 @@ class LatestCheckpoint(ModelCheckpoint):
             self._save_topk_checkpoint(trainer, candidates)
             self._save_last_checkpoint(trainer, candidates)
         super().on_train_end(trainer, pl_module)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint IO, saving a local checkpoint through
+    :func:`~lightning_pdiff.archive.files.atomic_writer`: to a temporary file next to it, renamed over it when
+    complete. (Lightning's own save stages the file in the system temporary folder and moves it; across file
+    systems that move copies into the destination, so a full disk truncates the earlier ``last.ckpt``.) Remote
+    paths and ``storage_options`` go to Lightning's implementation."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        from fsspec.utils import get_protocol
+
+        if storage_options is not None or get_protocol(str(path)) != "file":
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        import io
+
+        from lightning_pdiff.archive.files import write_atomic
+
+        # Serialised in memory first, as Lightning does: torch's zip writer turns a failed write into a RuntimeError
+        # that hides the OSError (a full disk) this should report.
+        buffer = io.BytesIO()
+        torch.save(checkpoint, buffer)
+        write_atomic(path, buffer.getbuffer())
+        return None
 
 
 #: The forced callbacks: key -> (class, defaults). A config (or ``--rollout.num_episodes 50``) overrides any of them.
@@ -195,6 +224,18 @@ class PdiffCLI(LightningCLI):
             self.trainer.callbacks = [cb for cb in self.trainer.callbacks if not isinstance(cb, LearningRateMonitor)]
         # What Ctrl-C keeps: `pdiff: interrupted: kept the checkpoint .../last.ckpt (epoch N); ... --ckpt_path last`.
         self.trainer.callbacks.append(FitInterruptNote())
+
+    def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
+        # The atomic checkpoint IO joins the trainer's plugins unless a plugin or the strategy brings its own.
+        config = {**self._get(self.config_init, "trainer", default={}), **kwargs}
+        plugins = config.get("plugins")
+        plugins = [] if plugins is None else list(plugins) if isinstance(plugins, (list, tuple)) else [plugins]
+        strategy = config.get("strategy")
+        own = any(isinstance(p, CheckpointIO) for p in plugins) or (
+            isinstance(strategy, Strategy) and getattr(strategy, "_checkpoint_io", None) is not None)
+        if not own:
+            kwargs["plugins"] = [*plugins, AtomicCheckpointIO()]
+        return super().instantiate_trainer(**kwargs)
 
     def _trainer_config(self) -> Any:
         return self.config[self.subcommand].trainer if self.subcommand else self.config.trainer

@@ -33,7 +33,6 @@ from __future__ import annotations
 import concurrent.futures  # noqa: E402
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
-import os
 import threading  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -47,13 +46,15 @@ import torch  # noqa: E402
 from lightning_pdiff import sigint  # noqa: E402
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec  # noqa: E402
 from lightning_pdiff.envs.locomotion import LocomotionEnv, make_env  # noqa: E402
+from lightning_pdiff.evaluation.compile_cache import CACHE_ENV_VAR as CACHE_ENV_VAR  # noqa: E402
+from lightning_pdiff.evaluation.compile_cache import cache_problem, chosen_cache_dir  # noqa: E402
+from lightning_pdiff.evaluation.compile_cache import default_cache_dir as default_cache_dir  # noqa: E402
+
+# CACHE_ENV_VAR and default_cache_dir (imported above) are re-exported: callers name them from this module.
 
 log = logging.getLogger(__name__)
 
 ArrayLike = torch.Tensor | np.ndarray | jax.Array
-
-#: Env var naming the persistent compilation cache folder; ``0`` disables the cache.
-CACHE_ENV_VAR = "PDIFF_JAX_CACHE"
 
 # Rough peak bytes of one env in the rollout, in multiples of its state size (scan carries, physics temporaries).
 # XLA's memory analysis on walker2d/spring, 64 policies x 4 episodes: temporaries ~13 states per env; the margin
@@ -69,33 +70,34 @@ _ENVS: dict[tuple[str, str, bool], LocomotionEnv] = {}
 _COMPILED: dict[tuple[_RolloutKey, int], Callable[..., Any]] = {}
 
 
-def default_cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/lightning_pdiff/jax`` (``~/.cache/lightning_pdiff/jax`` when XDG is unset)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "lightning_pdiff" / "jax"
-
-
 def setup_compilation_cache() -> Path | None:
     """Turn on JAX's persistent compilation cache once per process (idempotent).
 
     The folder is ``$PDIFF_JAX_CACHE`` if set (``0`` disables the cache), else :func:`default_cache_dir`. A cache
-    folder the user already configured through ``jax.config`` is left alone. Must run before the first compile:
-    JAX fixes its cache when it first compiles.
+    folder the user already configured through ``jax.config`` is left alone. A folder that cannot be created or
+    written (a read-only home, a path through a file) is skipped with one warning that names it and says how to
+    choose another: the rollouts compile without the cache. Must run before the first compile: JAX fixes its
+    cache when it first compiles.
 
     Returns:
-        The cache folder in use, or ``None`` when disabled.
+        The cache folder in use, or ``None`` when disabled or skipped.
+
+    Raises:
+        ValueError: ``$PDIFF_JAX_CACHE`` names a regular file (asked again on the next call).
     """
     global _cache_configured
     with _cache_lock:
         current = jax.config.jax_compilation_cache_dir
         if _cache_configured or current:
             return Path(current) if current else None
+        path = chosen_cache_dir()
         _cache_configured = True
-        choice = os.environ.get(CACHE_ENV_VAR)
-        if choice == "0":
+        if path is None:
             return None
-        path = Path(choice) if choice else default_cache_dir()
-        path.mkdir(parents=True, exist_ok=True)
+        problem = cache_problem(path)
+        if problem is not None:
+            log.warning("%s", problem)
+            return None
         jax.config.update("jax_compilation_cache_dir", str(path))
         return path
 

@@ -1,7 +1,7 @@
 """Figures for evaluation: archive heatmaps, objective CDFs and target-vs-achieved measure plots.
 
 Every helper builds a standalone :class:`matplotlib.figure.Figure` (no pyplot figure manager, so it is safe in
-training callbacks, threads and headless runs) and returns it; :func:`save_figure` writes one to disk.
+training callbacks, threads and headless runs) and returns it; :func:`save_figure` writes one to disk, atomically.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from ribs.archives import GridArchive
 from ribs.visualize import grid_archive_heatmap
 
 from lightning_pdiff.archive.archive import GridSpec
+from lightning_pdiff.archive.files import atomic_writer
 from lightning_pdiff.evaluation.metrics import ArrayLike, ObjectiveCDF, _as_measures
 from lightning_pdiff.evaluation.reconstruction import ReconstructionResult, insert_best_per_cell
 
@@ -210,8 +211,17 @@ def measure_scatter_figure(
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
-    """Write ``fig`` to ``path`` (format from the suffix), creating parent folders; returns the path."""
+    """Write ``fig`` to ``path`` (format from the suffix, PNG without one), creating parent folders; returns the path.
+
+    The figure is drawn onto a temporary file next to ``path`` that replaces it only once complete
+    (:func:`~lightning_pdiff.archive.files.atomic_writer`): a full disk or a failing backend leaves the earlier
+    file as it was.
+
+    Raises:
+        WriteError: the file could not be written (nothing was replaced).
+    """
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
+    fmt = out.suffix[1:].lower() or "png"
+    with atomic_writer(out) as f:
+        fig.savefig(f, dpi=dpi, format=fmt)
     return out

@@ -157,15 +157,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--num-elites", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    archive = make_archive(args.num_elites, seed=args.seed)
-    ppga_dataframe(archive).to_pickle(args.out / "ppga_walker2d.pkl")
-    ga = pyribs_grid_archive(archive)
     import pickle
 
-    with open(args.out / "pyribs_walker2d.pkl", "wb") as f:
+    from lightning_pdiff.archive.files import atomic_writer
+
+    archive = make_archive(args.num_elites, seed=args.seed)
+    ga = pyribs_grid_archive(archive)
+    # Each file whole or not at all (a pandas or pickle writer given a handle writes into it as to a path).
+    with atomic_writer(args.out / "ppga_walker2d.pkl") as f:
+        ppga_dataframe(archive).to_pickle(f)
+    with atomic_writer(args.out / "pyribs_walker2d.pkl") as f:
         pickle.dump(ga, f)
-    ga.data(return_type="pandas").to_csv(args.out / "pyribs_walker2d.csv", index=False)
+    with atomic_writer(args.out / "pyribs_walker2d.csv", "w") as f:
+        ga.data(return_type="pandas").to_csv(f, index=False)
 
 
 if __name__ == "__main__":

@@ -359,15 +359,17 @@ def carried_encoder_files(state: Any) -> dict[str, bytes]:
 
 def write_encoder_folder(folder: str | Path, files: Mapping[str, bytes], weights: Mapping[str, torch.Tensor]) -> None:
     """Write a ``save_pretrained``-style folder (config, tokenizer files, ``model.safetensors``) that
-    :func:`load_text_encoder` reads offline."""
-    from safetensors.torch import save_file
+    :func:`load_text_encoder` reads offline. Each file is written atomically (a full disk names the file)."""
+    from safetensors.torch import save
+
+    from lightning_pdiff.archive.files import write_atomic
 
     folder = Path(folder)
     for name, data in files.items():
-        (folder / name).write_bytes(data)
+        write_atomic(folder / name, data)
     # Tied tensors (T5's shared embedding) share storage after torch.load; safetensors stores each on its own.
-    save_file({k: v.detach().cpu().contiguous().clone() for k, v in weights.items()}, str(folder / _WEIGHTS_FILE),
-              metadata={"format": "pt"})
+    write_atomic(folder / _WEIGHTS_FILE, save({k: v.detach().cpu().contiguous().clone() for k, v in weights.items()},
+                                              metadata={"format": "pt"}))
 
 
 class TextConditioner(Conditioner):
