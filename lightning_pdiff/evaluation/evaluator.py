@@ -8,22 +8,17 @@ retraces. Batches larger than the compiled chunk are split; a short last chunk i
 Episodes end at their first ``done``: the return sums rewards up to and including that step, the measures are
 the per-foot fractions of those steps with the foot in contact, and the length counts them (at most ``T``).
 
-Numerical note (CPU, measured on walker2d/spring, jax 0.10.2): within one compiled chunk size a policy's result
-does not depend on its batch position or on the other policies in the batch (permuted batches of 4 and of 64
-policies were bit-identical). The compiled chunk size itself matters: XLA generates different code for other
-shapes, so evaluating the same policies in chunks of 16 instead of 64 moved every result (random-init actors,
-T=250: mean returns by up to 0.6, single episodes by up to 2.5, contact fractions by up to 0.024; 3x-scaled,
-more chaotic actors: up to 24 / 94 / 0.11, with 58 of 256 episodes ending at another step). Small chunks (2 vs 4)
-agreed bit for bit. Chaotic dynamics amplify last-bit differences; compare policies evaluated with the same chunk
-size, ideally in the same call. The chunk size depends only on ``num_policies``, ``num_episodes``, the env and
-the memory budget, so the same settings always give the same numbers.
+Numerics: within one compiled chunk size a policy's result does not depend on its batch position or on the other
+policies in the batch. The compiled chunk size itself matters: XLA generates different code for other shapes, so
+the same policies evaluated in chunks of another size differ in the last bits, which chaotic dynamics amplify
+(docs/evaluation.md). Compare policies evaluated with the same chunk size. The chunk size depends only on
+``num_policies``, ``num_episodes``, the env and the memory budget, so the same settings always give the same numbers.
 
 Several host devices (``devices=2``, :func:`use_host_devices`): the chunks are dispatched in turn to the CPU
 devices JAX was started with, each device's calls made from a Python thread of its own (the CPU client runs a call
 in the thread that makes it), so two cores roll out two chunks at once. The batch is then cut into chunks of
 ``ceil(num_policies / devices)``, and every result is the one a single device gives at that chunk size
-(``chunk_size=...``), bit for bit. One generator batch of halfcheetah (64 x 2 episodes x 1000 steps) on a 2-core AMD
-EPYC: 7.6 s on two devices against 13.3 s as one chunk on one (x1.76; ``benchmarks/devices.py``).
+(``chunk_size=...``), bit for bit (``benchmarks/devices.py`` times it).
 """
 
 from __future__ import annotations
