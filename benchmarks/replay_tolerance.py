@@ -11,7 +11,7 @@ generator's compiled batch (``batch_size`` policies, ``episodes`` episodes, the 
 - the share of elites that land in their stored cell, and the share alive at the last step.
 
 The figures set the replay tests' tolerances (``tests/test_shipped_archive.py``, ``tests/test_long_archive.py``)
-and the README's "Replays across machines"::
+and docs/results.md's "Replays across machines"::
 
     python benchmarks/replay_tolerance.py --out reports/replay_tolerance
     python benchmarks/replay_tolerance.py --isa native SSE4_2 --archive data/walker2d_me_25x25.safetensors

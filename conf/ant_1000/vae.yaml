@@ -1,11 +1,10 @@
-# ant, 1000-step archive (runs/archives/ant_cma_10x4_t1000.safetensors: 2,002 elites, 10^4 grid), stage 1 of
-# the walker2d 1000-step recipe (conf/walker2d_1000/vae.yaml, the same settings; only the archive and the run folders
-# differ, tests/test_configs.py holds them equal): the parameter loss, a 16x4x4 latent, 300 epochs (64 steps each),
-# rollouts every 100 epochs.
+# ant, 1000-step archive (runs/archives/ant_cma_10x4_t1000.safetensors: 10^4 grid of the four feet's contact
+# fractions), stage 1 of the walker2d 1000-step recipe (conf/walker2d_1000/vae.yaml; only the archive and the run
+# folders differ, tests/test_configs.py holds them equal). Figures: docs/results.md ("ant").
 #   pdiff fit --config conf/ant_1000/vae.yaml && pdiff fit --config conf/ant_1000/vae_action.yaml \
 #       && pdiff fit --config conf/ant_1000/vae_action100.yaml && pdiff fit --config conf/ant_1000/ldm.yaml
-# The archive is not shipped (about 85 MB); make it first (42 min on two cores; README "Table 2" has its SHA-256).
-# Without --devices 2 the same command makes a slightly different archive (2,043 elites, about 66 min on one core):
+# The archive is not shipped; make it first (docs/results.md has its SHA-256; without --devices 2 the same command
+# makes another archive):
 #   pdiff archive generate --env ant --grid 10 10 10 10 --iterations 450 --batch-size 64 --episodes 2 --episode-length 1000 \
 #       --seed 0 --checkpoint-every 10 --float16 --algorithm cma_mae --survivors-only --devices 2 \
 #       --out runs/archives/ant_cma_10x4_t1000.safetensors

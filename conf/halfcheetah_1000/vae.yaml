@@ -1,10 +1,9 @@
 # halfcheetah, 1000-step archive (runs/archives/halfcheetah_cma_50x50_t1000.safetensors, 50x50 grid of the two feet's
-# contact fractions), stage 1 of the walker2d 1000-step recipe (conf/walker2d_1000/vae.yaml, the same settings; only
-# the archive and the run folders differ, tests/test_configs.py holds them equal): the parameter loss, a 16x4x4
-# latent, 300 epochs, rollouts every 100 epochs.
+# contact fractions), stage 1 of the walker2d 1000-step recipe (conf/walker2d_1000/vae.yaml; only the archive and the
+# run folders differ, tests/test_configs.py holds them equal). Figures: docs/results.md ("halfcheetah").
 #   pdiff fit --config conf/halfcheetah_1000/vae.yaml && pdiff fit --config conf/halfcheetah_1000/vae_action.yaml \
 #       && pdiff fit --config conf/halfcheetah_1000/vae_action100.yaml && pdiff fit --config conf/halfcheetah_1000/ldm.yaml
-# The archive is not shipped; make it first (README "Table 2" has its time and SHA-256):
+# The archive is not shipped; make it first (docs/archives.md has the command, docs/results.md its SHA-256):
 #   pdiff archive generate --env halfcheetah --grid 50 50 --iterations 170 --batch-size 64 --episodes 2 --episode-length 1000 \
 #       --seed 0 --checkpoint-every 10 --float16 --algorithm cma_mae --survivors-only --out runs/archives/halfcheetah_cma_50x50_t1000.safetensors
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout

@@ -6,7 +6,7 @@
 #   pdiff fit --config conf/walker2d/ldm.yaml [--config conf/trainer/gpu.yaml]
 # Needs the trained VAE (conf/walker2d/vae.yaml writes runs/walker2d/vae/checkpoints/last.ckpt). The paper's settings:
 # conf/paper/walker2d/ldm.yaml.
-# Data: the shipped walker2d MAP-Elites archive (see README).
+# Data: the shipped walker2d MAP-Elites archive (docs/archives.md; figures in docs/results.md).
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

@@ -6,7 +6,7 @@
 # 250 epochs.
 #   pdiff fit --config conf/walker2d/ldm_text.yaml [--config conf/trainer/gpu.yaml]
 # Needs the trained VAE (conf/walker2d/vae.yaml writes runs/walker2d/vae/checkpoints/last.ckpt).
-# Data: the shipped walker2d MAP-Elites archive (see README).
+# Data: the shipped walker2d MAP-Elites archive (docs/archives.md; figures in docs/results.md).
 # Labels: pdiff archive label data/walker2d_me_25x25.safetensors --out data/walker2d_labels.json
 # Flan-T5-Small weights cannot be downloaded here: put them in the Hugging Face cache or pass a local folder as
 # model.init_args.text_encoder (any Hugging Face encoder works, e.g. the all-MiniLM-L6-v2 that the PyPI package

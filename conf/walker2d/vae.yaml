@@ -4,7 +4,7 @@
 # elites), gradient clipping 1.0, 1000 epochs, rollouts of the 50-region CVT subset with 10 episodes every 50 epochs.
 #   pdiff fit --config conf/walker2d/vae.yaml [--config conf/trainer/gpu.yaml]
 # The paper's settings: conf/paper/walker2d/vae.yaml.
-# Data: the shipped walker2d MAP-Elites archive (see README).
+# Data: the shipped walker2d MAP-Elites archive (docs/archives.md; figures in docs/results.md).
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

@@ -1,14 +1,8 @@
-# walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites): the measured LDM recipe of
-# conf/walker2d/ldm.yaml (Fourier measure features, condition embedding, clean-latent prediction, cosine decay,
-# DPM-Solver++ in 5 steps) on stage 3's VAE (conf/walker2d_1000/vae_action100.yaml), at batch 128 with the learning
-# rate doubled: 500 epochs of 10 steps (5,000 optimiser steps), rollouts every 250 epochs, 14 min on one core.
-# A UNet step costs 0.94 ms per latent at batch 128 against 1.62 at 32 (benchmarks/ldm.py). Measured on the same VAE
-# (10 episodes; README "A 1000-step archive"): over seeds 0, 1, 2 coverage ratio 0.927 +- 0.010, QD ratio 0.927 +-
-# 0.012 (per seed 0.940 / 0.917 / 0.923; noise floor 1.007; reports/walker2d_1000/ldm_e500_s012). At seed 0, 1000
-# epochs (25 min) gave 0.931, against 0.940 here. Batch 32 (lr 1e-3, 1000 epochs = 39,000 steps, 44-51 min) gave
-# 0.939 +- 0.011 over the same seeds: for that last 0.01, `--data.init_args.batch_size 32 --model.init_args.lr 1.0e-3
-# --trainer.max_epochs 1000`. Latent recall (`pdiff evaluate latents`): 1.000 for all three, the sampled latent a
-# median 0.157 of the nearest-neighbour gap from its elite's own at 500 epochs (1000: 0.054).
+# walker2d, 1000-step archive: the LDM of the recipe on stage 3's VAE (conf/walker2d_1000/vae_action100.yaml): the
+# measured LDM recipe of conf/walker2d/ldm.yaml (Fourier measure features, condition embedding, clean-latent
+# prediction, cosine decay, DPM-Solver++ in 5 steps) at batch 128 with the learning rate doubled, 500 epochs, which
+# trains in a quarter of the time of batch 32 for 1000 epochs. For batch 32: `--data.init_args.batch_size 32
+# --model.init_args.lr 1.0e-3 --trainer.max_epochs 1000`. Figures: docs/results.md ("The 1000-step archive").
 #   pdiff fit --config conf/walker2d_1000/ldm.yaml
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in

@@ -1,14 +1,9 @@
-# walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors: 1,235 elites), stage 1 of the measured
-# VAE recipe: the parameter loss, a 16x4x4 latent (256 numbers per policy; 4x4x4 reached coverage ratio 0.695,
-# this 0.715), 300 epochs (39 steps each: 11,700 optimiser steps), rollouts every 100 epochs. Stage 2,
-# conf/walker2d_1000/vae_action.yaml, fine-tunes it with the action loss (coverage ratio 0.755 -> 0.854 at 2 episodes).
-# 200 epochs save 7 min but cost the chain: stage 3's action error 0.092 -> 0.103, coverage ratio 0.923 -> 0.902
-# (10 episodes, seed 0, reports/walker2d_1000/recipe31_vae_s0).
-#   pdiff fit --config conf/walker2d_1000/vae.yaml          # about 22 min on one core (200 epochs: 15.0 min)
-#   pdiff fit --config conf/walker2d_1000/vae_action.yaml   # then this, 7.7 min (and vae_action100.yaml, 17 min)
-# The checkpoint kept as "best" is the one with the lowest val/action_rel_error: over 9 checkpoints of two runs it
-# ranked them as the whole archive's coverage ratio does (Spearman -0.93; the CVT-50 subset's coverage ratio +0.73,
-# the parameter loss -0.72; benchmarks/monitor_tracking.py). With val_fraction 0 it is every elite, rollout-free.
+# walker2d, 1000-step archive (data/walker2d_cma_50x50_t1000.safetensors): stage 1 of the VAE recipe, the parameter
+# loss with a 16x4x4 latent for 300 epochs, which gets the decoder near the archive before the action loss of stage 2
+# (conf/walker2d_1000/vae_action.yaml) makes the policies act like their elites. The kept "best" checkpoint has the
+# lowest val/action_rel_error, which ranks checkpoints as the whole archive's coverage does.
+# Why, and the figures: docs/training.md ("The 1000-step recipe") and docs/results.md ("The 1000-step archive").
+#   pdiff fit --config conf/walker2d_1000/vae.yaml
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

@@ -1,10 +1,8 @@
-# walker2d, 1000-step archive: stage 2 of the measured VAE recipe (of three). It starts from stage 1's weights
-# (conf/walker2d_1000/vae.yaml; init_weights) and fine-tunes them with the action loss: each decoded policy's
-# mean actions against its original's on 32 states per policy drawn from the original's observation normaliser
-# (functional_weight; the parameter loss stays). A fresh Adam at 3e-4 on a cosine, 100 epochs (3,900 steps).
-# Measured (2 episodes, seed 0, reports/tolerance/walker2d_1000): coverage ratio 0.755 -> 0.825 at 50 epochs ->
-# 0.854 at 100; QD ratio 0.782 -> 0.872; reward ratio 1.098 -> 1.062; whole-archive action error 0.189 -> 0.146.
-# Stage 3, conf/walker2d_1000/vae_action100.yaml, raises the action loss's weight to 100.
+# walker2d, 1000-step archive: stage 2 of the VAE recipe. It starts from stage 1's weights (init_weights) and adds the
+# action loss at weight 10 (each decoded policy's mean actions against its elite's, on 32 states per policy drawn from
+# the elite's observation normaliser), a fresh Adam at 3e-4 on a cosine for 100 epochs. Stage 3 is
+# conf/walker2d_1000/vae_action100.yaml. Why, and the figures: docs/training.md and docs/results.md
+# ("Why the action loss matters").
 #   pdiff fit --config conf/walker2d_1000/vae.yaml && pdiff fit --config conf/walker2d_1000/vae_action.yaml
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in

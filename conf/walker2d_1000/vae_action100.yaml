@@ -1,14 +1,8 @@
-# walker2d, 1000-step archive: stage 3 of the measured VAE recipe. It starts from stage 2's weights
-# (conf/walker2d_1000/vae_action.yaml) and weighs the action loss 10x more (functional_weight 100): a fresh Adam at
-# 3e-4 on a cosine over 250 epochs. The parameter loss grows while the action error falls: the decoder trades
-# weight accuracy for behaviour. Whole-archive action error (val/action_rel_error): 0.164 at epoch 0, 0.112 after
-# 100 epochs (the earlier length), 0.092 after 250. At 10 episodes over seeds 0, 1, 2
-# (reports/walker2d_1000/vae_action100_e250_s012, 2-core AMD EPYC): coverage ratio 0.926 +- 0.008, QD ratio
-# 0.930 +- 0.008, reward ratio 1.012, against a noise floor of 1.007 / 1.008 (100 epochs, seed 0: 0.909 / 0.911).
-# The checkpoint kept as best is the one with the lowest val/action_rel_error.
-#   pdiff fit --config conf/walker2d_1000/vae.yaml            # stage 1, about 22 min on one core
-#   pdiff fit --config conf/walker2d_1000/vae_action.yaml     # stage 2, 7.7 min
-#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml  # stage 3, 17 min
+# walker2d, 1000-step archive: stage 3 of the VAE recipe. It starts from stage 2's weights and weighs the action loss
+# 10x more (functional_weight 100), a fresh Adam at 3e-4 on a cosine for 250 epochs: the decoder trades weight accuracy
+# for behaviour. The LDM (conf/walker2d_1000/ldm.yaml) trains on its latents. Figures: docs/results.md
+# ("The 1000-step archive").
+#   pdiff fit --config conf/walker2d_1000/vae_action100.yaml   # after vae.yaml and vae_action.yaml
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

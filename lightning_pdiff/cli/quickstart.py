@@ -59,9 +59,8 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
     from lightning_pdiff.archive.files import write_atomic
 
-    # Measured on a 2-core machine: 10 LDM epochs took 11 s with two intra-op threads and 13 s with one when the
-    # machine was idle, but 114 s with two and 14 s with one while other processes ran (JAX's rollouts among
-    # them): one thread is the safe default for models this small.
+    # Two intra-op threads stall on models this small while other processes (JAX's rollouts among them) load the
+    # machine, and gain little when it is idle: one thread is the safe default (docs/results.md, "Benchmarks").
     torch.set_num_threads(args.threads)
     extra = [f"--data.init_args.archive_path={args.archive}"] if args.archive else []
     # Ctrl-C during the VAE's fit: quickstart starts over. During the LDM's: the VAE is trained, and its fit by

@@ -192,7 +192,7 @@ class LocomotionEnv:
         self.episode_length = int(episode_length)
         with warnings.catch_warnings():
             # Brax's notice that it is unmaintained, raised on every env build: the project runs on Brax on purpose
-            # (the README's "Installing" section), so repeating it in every run and test only hides other warnings.
+            # (docs/getting-started.md, "Installing"), so repeating it in every run and test only hides other warnings.
             warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
             try:
                 self.brax_env = brax_envs.get_environment(name, backend=backend, **brax_kwargs)

@@ -2,7 +2,7 @@
 
 ``pdiff evaluate reconstruct`` rolls out three sets of policies per seed: the archive's originals, the model's
 policies and the originals again with fresh keys (the noise floor). Two of the three do not depend on the model:
-on a 1,235-elite, 1000-step archive at 10 episodes each pass takes 12 minutes on one core, so the cache turns a
+on a large, long-horizon archive each pass is the costly part of an evaluation, so the cache turns a
 model's evaluation from three passes into one after the first model.
 
 An entry is keyed by everything the result depends on: the exact bytes of the policies and their observation

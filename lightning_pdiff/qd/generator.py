@@ -68,8 +68,8 @@ class GeneratorConfig:
     episode_length: int = 250
     backend: str = "spring"
     seed: int = 0
-    #: CMA-MAE is the default: on walker2d with 1000-step episodes and the same 10,048 evaluations it reached
-    #: 2.3x the QD score of Iso+LineDD, 905 against 762 elites, and 68% against 14% of elites alive at the end.
+    #: CMA-MAE is the default: at an equal budget it reaches more cells and a higher QD score than Iso+LineDD, with
+    #: policies that mostly survive the episode (docs/results.md, "Archives and the generator").
     algorithm: Literal["iso_line", "cma_mae"] = "cma_mae"
     iso_sigma: float = 0.005
     line_sigma: float = 0.05

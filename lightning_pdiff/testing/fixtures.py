@@ -1,6 +1,6 @@
 """Seeded fixture archives whose policies are real PPGA-style actor modules.
 
-``python -m lightning_pdiff.testing.fixtures --out DIR`` writes the fixtures the tests and the README use:
+``python -m lightning_pdiff.testing.fixtures --out DIR`` writes the fixtures the tests and the docs use:
 a PPGA-layout pickled DataFrame, a pyribs 0.12 ``GridArchive`` pickle and its DataFrame as CSV. Everything is a
 function of the seed, so the files can be rebuilt byte for byte.
 """

@@ -1,8 +1,8 @@
 # Paper replica, VAE for hopper: the paper's hyperparameters and training, on the data of
 # conf/hopper/vae.yaml, with the research code's networks (SumeetBatra/diffusion_models): its full-resolution CNN
 # encoder and its graph-hypernetwork decoder (MLP_GHN: every weight matrix sliced from one predicted
-# max-size matrix) with its obs-normaliser decoder. Parameter counts and where the replica differs: README,
-# "Paper replica".
+# max-size matrix) with its obs-normaliser decoder. Parameter counts and where the replica differs:
+# docs/training.md, "Paper replica".
 #   pdiff fit --config conf/paper/hopper/vae.yaml [--config conf/trainer/gpu.yaml]
 # Data: make an archive first, e.g.
 #   pdiff archive generate --env hopper --out data/hopper.safetensors --float16

@@ -2,7 +2,7 @@
 # of conf/humanoid/ldm.yaml, with the research code's UNet (algorithm/train.py of SumeetBatra/diffusion_models:
 # ConditionalUNet(channels=64, n_res_blocks=1, channel_multipliers=[1, 2, 4], n_heads=4, d_cond=256,
 # attention_levels=[])), i.e. lightning_pdiff.models.ldm.unet.RESEARCH_UNET. Parameter counts and where the
-# replica differs: README, "Paper replica".
+# replica differs: docs/training.md, "Paper replica".
 #   pdiff fit --config conf/paper/humanoid/ldm.yaml [--config conf/trainer/gpu.yaml]
 # Needs the trained replica VAE (conf/paper/humanoid/vae.yaml writes runs/paper/humanoid/vae/checkpoints/last.ckpt).
 # Data: make an archive first, e.g.

@@ -2,10 +2,10 @@
 # of conf/walker2d/ldm.yaml, with the research code's UNet (algorithm/train.py of SumeetBatra/diffusion_models:
 # ConditionalUNet(channels=64, n_res_blocks=1, channel_multipliers=[1, 2, 4], n_heads=4, d_cond=256,
 # attention_levels=[])), i.e. lightning_pdiff.models.ldm.unet.RESEARCH_UNET. Parameter counts and where the
-# replica differs: README, "Paper replica".
+# replica differs: docs/training.md, "Paper replica".
 #   pdiff fit --config conf/paper/walker2d/ldm.yaml [--config conf/trainer/gpu.yaml]
 # Needs the trained replica VAE (conf/paper/walker2d/vae.yaml writes runs/paper/walker2d/vae/checkpoints/last.ckpt).
-# Data: the shipped walker2d MAP-Elites archive (see README).
+# Data: the shipped walker2d MAP-Elites archive (docs/archives.md; figures in docs/results.md).
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

@@ -1,10 +1,10 @@
 # Paper replica, VAE for walker2d: the paper's hyperparameters and training, on the data of
 # conf/walker2d/vae.yaml, with the research code's networks (SumeetBatra/diffusion_models): its full-resolution CNN
 # encoder and its graph-hypernetwork decoder (MLP_GHN: every weight matrix sliced from one predicted
-# max-size matrix) with its obs-normaliser decoder. Parameter counts and where the replica differs: README,
-# "Paper replica".
+# max-size matrix) with its obs-normaliser decoder. Parameter counts and where the replica differs:
+# docs/training.md, "Paper replica".
 #   pdiff fit --config conf/paper/walker2d/vae.yaml [--config conf/trainer/gpu.yaml]
-# Data: the shipped walker2d MAP-Elites archive (see README).
+# Data: the shipped walker2d MAP-Elites archive (docs/archives.md; figures in docs/results.md).
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

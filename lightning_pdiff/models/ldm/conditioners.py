@@ -148,10 +148,9 @@ class MeasureConditioner(Conditioner):
     numbers: ``sin`` and ``cos`` of ``2 pi m B`` for a fixed Gaussian ``B`` of shape ``(k, F)`` and standard
     deviation ``fourier_scale`` (Tancik et al., 2020). An archive's neighbouring cells (0.04 apart on a 25 x 25
     grid) hold unrelated elites, so the map from measures to latents changes on that scale; an MLP on raw
-    measures in [0, 1] learns such a function very slowly (spectral bias). Measured on the shipped walker2d
-    archive, regressing its 366 latents from their measures for 3000 steps: the raw MLP picks the right elite for
-    3% of the cells, Fourier features of scale 10 for 91-99%. ``B`` is drawn from ``fourier_seed`` and saved as a
-    buffer, so a checkpoint rebuilds the same features.
+    measures in [0, 1] learns such a function very slowly (spectral bias); Fourier features let it pick the
+    right elite per cell (docs/training.md). ``B`` is drawn from ``fourier_seed`` and saved as a buffer, so a
+    checkpoint rebuilds the same features.
 
     Args:
         measure_dim: Number of measures ``k``.

@@ -2,7 +2,7 @@
 
 A text LDM must learn, from one label per elite, which of the many elites sharing a label to generate; a
 measure LDM only has to reproduce the elite of the cell it is asked for, and does that far more accurately
-(README, "Composition and language"). :class:`TextViaMeasures` chains the two halves of that problem:
+(docs/composition.md). :class:`TextViaMeasures` chains the two halves of that problem:
 
 1. :class:`LabelMeasurePrior`, ``p(measures | label)``: the measures of the archive's elites that carry the label
    (the empirical distribution of the training data, the distribution a text model is trained to learn), one

@@ -76,7 +76,7 @@ class LatentDiffusionModule(L.LightningModule):
     Logged: ``train/loss``, ``val/loss`` (validation draws its steps and noise from a seeded generator, so the
     value is comparable across epochs).
 
-    The defaults are the measured recipe (README "Fidelity on the shipped archive"), which ``conf/<env>/ldm.yaml``
+    The defaults are the measured recipe (docs/training.md, "The module defaults"), which ``conf/<env>/ldm.yaml``
     use: Fourier features of the measures, the condition also in the UNet's time embedding, clean-latent
     prediction, a cosine learning-rate decay, and DPM-Solver++(2M) sampling in 5 steps. The paper's settings
     (raw measures, cross-attention only, noise prediction, a constant rate, 100 DDIM steps, the research code's

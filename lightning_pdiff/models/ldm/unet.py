@@ -354,8 +354,8 @@ class ConditionalUNet(nn.Module):
         dropout: Dropout inside the ResBlocks.
         condition_embedding: Also add a projection of the condition (its tokens' masked mean) to the time
             embedding, so every ResBlock sees it, as class-conditional diffusion UNets do. The paper's UNet
-            (False) sees the condition only through the middle transformer's cross-attention; on the shipped
-            walker2d archive that learned the measure -> policy map about 2.5 times more slowly (see README).
+            (False) sees the condition only through the middle transformer's cross-attention, which learns the
+            measure -> policy map more slowly (docs/results.md, "How the 250-step LDM reached its coverage").
         skip_connections: ``"blocks"``: a skip from each down ResBlock to its mirror, ``num_res_blocks`` up blocks
             per level; ``"all"`` (the research code, as LDM/ADM UNets): skips also from the input layer and every
             downsampling layer, ``num_res_blocks + 1`` up blocks per level.

@@ -46,7 +46,7 @@ PolicyReconstructor = PolicySource
 class VAEModule(L.LightningModule):
     """Trains :class:`~lightning_pdiff.models.vae.torch_model.PolicyVAE`.
 
-    The defaults are the measured recipe (README "Fidelity on the shipped archive"), which ``conf/<env>/vae.yaml``
+    The defaults are the measured recipe (docs/training.md, "The module defaults"), which ``conf/<env>/vae.yaml``
     use: the GHN32 decoder, per-parameter archive normalisation, Adam 1e-3 decayed along a cosine to 1e-5.
     The paper's settings (GHN16, Adam 1e-4 at a constant rate, normalisation per env, the research code's encoder
     and decoder) are spelled out in ``conf/paper/<env>/vae.yaml``, which replicates the paper.

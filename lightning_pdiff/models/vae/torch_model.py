@@ -220,9 +220,9 @@ class MatrixEncoder(nn.Module):
         """The patch convolution as one GEMM: ``(B, out, in)`` -> ``(B, channels, rows', cols')``.
 
         Kernel = stride, so each output cell is a dot product with one disjoint patch: cutting the matrix into
-        patches and multiplying by ``self.patch``'s weights gives the convolution's result (to float rounding) at
-        a quarter of its CPU time with its backward (2.4 against 9.4 ms for a 128 x 128 matrix, batch 32, one
-        thread). The result is laid out channels-last, which the 3x3 convolutions after it also run faster on.
+        patches and multiplying by ``self.patch``'s weights gives the convolution's result (to float rounding) in
+        one matrix multiply, whose backward is far cheaper on a CPU than a strided convolution's. The result is laid
+        out channels-last, which the 3x3 convolutions after it also run faster on.
         """
         x = F.pad(w, self.pad) if any(self.pad) else w
         b, rows, cols = x.shape
