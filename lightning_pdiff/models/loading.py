@@ -357,14 +357,14 @@ def model_archive(loaded: LoadedModel, path: str | None = None, check_policies: 
 
     path = path or loaded.training_archive()
     archive = load_archive(path, **read_options)
-    if archive.env is not None:
-        check_env(loaded, archive.env.name, path, allow_env_mismatch)
     spec = loaded.model.policy_spec
     if check_policies and spec != archive.spec:
         raise ValueError(
             f"{path}: its policies ({archive.spec.describe()}) differ from the model's ({spec.describe()}) in "
             f"{loaded.path}"
         )
+    if archive.env is not None:  # after the policies: a misfit cannot be forced, another env can
+        check_env(loaded, archive.env.name, path, allow_env_mismatch)
     return path, archive
 
 
@@ -445,8 +445,6 @@ def model_env(loaded: LoadedModel, archive: Archive | None, why_no_archive: str 
         raise ValueError(f"{loaded.path}: the env is unknown ({reason}): pass --env (one of {sorted(ENV_SPECS)})")
     if name not in ENV_SPECS:
         raise ValueError(f"unknown env {name!r}; known: {sorted(ENV_SPECS)}")
-    given = archive is None or archive.env is None or name != archive.env.name
-    check_env(loaded, name, "--env" if given else str(archive.source), allow_env_mismatch)
     if episode_length is not None and episode_length <= 0:
         raise ValueError(f"--episode-length: {episode_length} is not a positive number of steps (leave it out to use "
                          "the training archive's)")
@@ -459,4 +457,6 @@ def model_env(loaded: LoadedModel, archive: Archive | None, why_no_archive: str 
     if backend != BRAX_V1 and (spec.obs_dim, spec.action_dim) != (env_spec.obs_dim, env_spec.action_dim):
         raise ValueError(f"{loaded.path}: generates {spec.describe()}, which does not fit {name} "
                          f"(obs={env_spec.obs_dim}, act={env_spec.action_dim})")
+    given = archive is None or archive.env is None or name != archive.env.name
+    check_env(loaded, name, "--env" if given else str(archive.source), allow_env_mismatch)
     return {"name": name, "backend": backend, "episode_length": int(episode_length)}
