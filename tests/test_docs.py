@@ -10,33 +10,27 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def site(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("site")
+def _build(out: Path) -> None:
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
     done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(ROOT / "mkdocs.yml"),
                            "-d", str(out)], cwd=out, env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout + done.stderr
-    return out
 
 
 def _text(page: Path) -> str:
     return html.unescape(re.sub(r"<[^>]+>", "", page.read_text()))
 
 
-def test_the_docs_build_strict_and_every_page_is_rendered(site):
+def _every_page_is_rendered(site: Path) -> None:
     pages = {str(p.relative_to(ROOT / "docs").with_suffix("")) for p in (ROOT / "docs").rglob("*.md")}
     built = {str(p.parent.relative_to(site)) if p.parent != site else "index" for p in site.rglob("index.html")}
-    expected = {"index" if p == "index" else p for p in pages}
-    assert expected <= built, sorted(expected - built)
+    assert pages <= built, sorted(pages - built)
 
 
-def test_the_cli_reference_is_every_commands_own_help(site):
+def _the_cli_reference_is_every_commands_own_help(site: Path) -> None:
     """The page is rendered from the parsers at build time, so it says what ``--help`` says."""
     from lightning_pdiff.cli.main import build_tool_parser
 
@@ -51,9 +45,36 @@ def test_the_cli_reference_is_every_commands_own_help(site):
                 assert option in text, (name, option)
 
 
-def test_the_api_reference_renders_the_docstrings(site):
+def _the_api_reference_renders_the_docstrings(site: Path) -> None:
     from lightning_pdiff.evaluation import fidelity
 
     text = _text(site / "reference" / "api" / "index.html")
     first_line = fidelity.rollout_and_score.__doc__.strip().splitlines()[0].replace("`", "")
     assert " ".join(first_line.split()[:6]) in " ".join(text.split())
+
+
+def test_the_docs_build_strict_with_the_cli_and_api_references_generated(tmp_path):
+    """One build (it takes a while), then what a reader of the site relies on."""
+    _build(tmp_path)
+    _every_page_is_rendered(tmp_path)
+    _the_cli_reference_is_every_commands_own_help(tmp_path)
+    _the_api_reference_renders_the_docstrings(tmp_path)
+
+
+def _anchors(page: Path) -> set[str]:
+    """The ids MkDocs' toc gives a page's headings (lower case, punctuation dropped, spaces as dashes)."""
+    headings = re.findall(r"^#+ (.+)$", page.read_text(), flags=re.MULTILINE)
+    return {re.sub(r"[\s]+", "-", re.sub(r"[^\w\s-]", "", h.strip().lower())) for h in headings}
+
+
+def test_every_link_of_the_readme_leads_to_a_page_and_heading_that_exist():
+    """The README is read on the forge, outside the docs build: its links into docs/ are checked here."""
+    links = re.findall(r"\]\(([^)#\s]+)(?:#([^)\s]+))?\)", (ROOT / "README.md").read_text())
+    assert links
+    for target, anchor in links:
+        if "://" in target:
+            continue
+        page = ROOT / target
+        assert page.is_file(), target
+        if anchor:
+            assert anchor in _anchors(page), (target, anchor)

@@ -147,6 +147,7 @@ def test_each_merged_report_is_the_merge_of_its_seed_reports(env, model):
     """Re-running one seed without merging again would leave the docs quoting a stale mean."""
     merged = _report(f"{env}_1000/{model}_seeds0-2")
     assert merged["seeds"] == [0, 1, 2]
+    assert merged["merged_from"] == [f"reports/{env}_1000/{model}_seed{s}/report.json" for s in merged["seeds"]]
     for seed, entry in zip(merged["seeds"], merged["per_seed"], strict=True):
         single = _report(f"{env}_1000/{model}_seed{seed}")
         assert single["seeds"] == [seed] and entry["seed"] == seed
