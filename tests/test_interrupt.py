@@ -1,8 +1,9 @@
 """Ctrl-C, as a user meets it (issue 26): every long command stops with one line on stderr saying what was kept and
-how to go on, exit code 130 and no traceback, and leaves no half-written file.
+how to go on, exit code 130 and no traceback, and leaves no half-written file (SIGTERM, exit code 143: also
+tests/test_sigterm.py).
 
-A real SIGINT goes to a real ``pdiff archive generate`` process; ``pdiff fit`` is interrupted where Ctrl-C would
-stop it (a ``KeyboardInterrupt`` inside the training loop, which Lightning handles itself)."""
+A real SIGINT, and a real SIGTERM, go to a real ``pdiff archive generate`` process; ``pdiff fit`` is interrupted where
+Ctrl-C would stop it (a ``KeyboardInterrupt`` inside the training loop, which Lightning handles itself)."""
 
 from __future__ import annotations
 
@@ -23,13 +24,14 @@ TESTS = Path(__file__).resolve().parent
 TINY_CONFIG = TESTS / "conf" / "vae_tiny.yaml"
 
 
-def interrupted_line(err: str, progress_prefix: str | None = None) -> str:
-    """The one line an interruption printed (stderr may also hold a progress bar, split on its carriage returns)."""
+def interrupted_line(err: str, progress_prefix: str | None = None, word: str = "interrupted") -> str:
+    """The one line an interruption printed (stderr may also hold a progress bar, split on its carriage returns);
+    ``word``: ``terminated`` after SIGTERM."""
     assert "Traceback" not in err, err
     lines = [line for part in err.split("\n") for line in part.split("\r") if line.strip()]
     if progress_prefix is not None:
         lines = [line for line in lines if not line.startswith(progress_prefix)]
-    assert len(lines) == 1 and lines[0].startswith("pdiff: interrupted: "), err
+    assert len(lines) == 1 and lines[0].startswith(f"pdiff: {word}: "), err
     return lines[0]
 
 
@@ -146,7 +148,9 @@ GENERATE = ["archive", "generate", "--env", "hopper", "--grid", "10", "--batch-s
 
 
 @pytest.mark.slow
-def test_sigint_stops_generate_keeping_its_checkpoint_and_resume_goes_on(tmp_path):
+@pytest.mark.parametrize("signum, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
+def test_a_signal_stops_generate_keeping_its_checkpoint_and_resume_goes_on(tmp_path, signum, code, word):
+    """Ctrl-C, and SIGTERM (Slurm's preemption, ``docker stop``), keep the checkpoint; ``--resume`` goes on from it."""
     from lightning_pdiff.archive import load_archive
 
     out = tmp_path / "hopper.safetensors"
@@ -155,19 +159,19 @@ def test_sigint_stops_generate_keeping_its_checkpoint_and_resume_goes_on(tmp_pat
     # A shell starts background jobs with SIGINT ignored, and Python keeps an ignored SIGINT ignored: give the child
     # the default disposition, as an interactive `pdiff` has, whatever runs this test.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=lambda: signal.signal(signum, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     assert ckpt.exists(), proc.communicate()[1] if proc.poll() is not None else "no checkpoint within 300 s"
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     _, err = proc.communicate(timeout=300)  # a loaded machine may be inside a compile when the signal comes
-    assert proc.returncode == 130
-    line = interrupted_line(err, progress_prefix="CMA-MAE")
+    assert proc.returncode == code
+    line = interrupted_line(err, progress_prefix="CMA-MAE", word=word)
     saved = load_archive(ckpt)
     iteration = saved.metadata["generator_state"]["iteration"]
     assert 1 <= iteration < 10000
-    assert line == (f"pdiff: interrupted: kept the checkpoint {ckpt} (iteration {iteration} of 10000, {len(saved)} "
+    assert line == (f"pdiff: {word}: kept the checkpoint {ckpt} (iteration {iteration} of 10000, {len(saved)} "
                     "elites); to go on, run the same command with --resume")
     assert not out.exists()  # no archive where a finished one is expected
     assert sorted(p.name for p in tmp_path.iterdir()) == [ckpt.name]  # and no temporary file

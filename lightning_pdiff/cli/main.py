@@ -6,7 +6,9 @@
 Bad input, in either, gets one line on stderr, ``pdiff: error: <file or option>: <what is wrong> (<what to do>)``,
 and exit code 2; ``--debug`` (anywhere on the command line) or ``PDIFF_DEBUG=1`` shows the traceback instead.
 Anything else (a bug) keeps its traceback. Ctrl-C gets one line too, ``pdiff: interrupted: kept ...; to go on,
-...``, and exit code 130 (:mod:`lightning_pdiff.cli.interrupt`). Both are decided in one place, :func:`run_command`.
+...``, and exit code 130; SIGTERM (Slurm's preemption, ``docker stop``, ``timeout``) the same line starting
+``pdiff: terminated:``, after the same saving, and exit code 143 (:mod:`lightning_pdiff.cli.interrupt`,
+:mod:`lightning_pdiff.sigint`). All of it is decided in one place, :func:`run_command`.
 """
 
 from __future__ import annotations
@@ -97,7 +99,9 @@ def split_debug(argv: Sequence[str]) -> tuple[list[str], bool]:
 
 
 def run_command(command: Callable[[], int | None], debug: bool = False, hint: Callable[[str], str] | None = None) -> int:
-    """Run one command: its exit code, or, for bad input, one line and 2, for Ctrl-C one line and 130.
+    """Run one command: its exit code, or, for bad input, one line and 2, for Ctrl-C one line and 130, for SIGTERM
+    one line and 143. A signal that came while the command finished (one Lightning took at the end of a fit) still
+    counts.
 
     Args:
         command: The command, called with no arguments; it notes what it keeps in :func:`interrupt.current`.
@@ -111,12 +115,14 @@ def run_command(command: Callable[[], int | None], debug: bool = False, hint: Ca
     with interrupt.watch() as progress:
         try:
             with sigint.installed():
-                return int(command() or 0)
+                code = int(command() or 0)
+                sigint.check()
+                return code
         except (KeyboardInterrupt, SystemExit) as e:
             if debug or not interrupt.interrupted(e):
                 raise
-            print(progress.line(), file=sys.stderr)
-            return interrupt.EXIT_CODE
+            print(progress.line(terminated=interrupt.terminated(e)), file=sys.stderr)
+            return interrupt.exit_code(e)
         except Exception as e:
             message = None if debug else error_message(e)
             if message is None:
@@ -226,7 +232,7 @@ def run_lightning(argv: Sequence[str] | None, debug: bool = False) -> int:
         progress.go_on(FIT_THEN, default=True)
         try:
             build_cli(None if argv is None else list(argv), exit_on_error=False)
-        except SystemExit as e:  # --help, --print_config; Ctrl-C during a fit goes on to run_command
+        except SystemExit as e:  # --help, --print_config; Ctrl-C or SIGTERM during a fit goes on to run_command
             if interrupt.interrupted(e):
                 raise
             return e.code if isinstance(e.code, int) else 0 if e.code is None else 2

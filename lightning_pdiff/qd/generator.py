@@ -386,7 +386,7 @@ class ArchiveGenerator:
         with tqdm(total=cfg.iterations, initial=self.iteration, disable=not self.progress, desc=cfg.algorithm_name,
                   unit="it", dynamic_ncols=True) as bar:
             while self.iteration < cfg.iterations:
-                sigint.check()  # a Ctrl-C that a garbage-collector callback swallowed during the last step
+                sigint.check()  # a Ctrl-C or SIGTERM that a garbage-collector callback swallowed during the last step
                 self.step()
                 self.elapsed = time.perf_counter() - t0
                 row = self.stats()
