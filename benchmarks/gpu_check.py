@@ -485,7 +485,7 @@ def _default_out() -> Path:
 
 def _cuda_available() -> bool:
     proc = subprocess.run([sys.executable, "-c", "import torch; print(int(torch.cuda.is_available()))"],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=600)
     return proc.stdout.strip().endswith("1")
 
 

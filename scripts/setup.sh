@@ -22,7 +22,7 @@ if [ "${1:-}" = "--gpu" ]; then
     constraints=$(mktemp)
     trap 'rm -f "$constraints"' EXIT
     grep -vE '^(torch|nvidia-[a-z0-9_-]+|triton)==' "$LOCK" > "$constraints"
-    "${pip[@]}" install --quiet -c "$constraints" -e ".[test,cuda]"
+    "${pip[@]}" install --quiet -c "$constraints" -e ".[test,docs,cuda]"
     "${pip[@]}" check
     exit 0
 fi
@@ -40,10 +40,10 @@ if [ "${PDIFF_INSTALLER:-uv}" = uv ] && "${pip[@]}" install --quiet "uv==$UV_VER
     # --no-deps: the lock is complete (tests/test_lock.py checks it against pyproject.toml), so nothing is
     # resolved and only the pinned files are installed; `check` proves the set is consistent.
     "${uv[@]}" install --python .venv/bin/python --no-deps "${torch_src[@]}" ${uv_index[@]+"${uv_index[@]}"} -r "$LOCK"
-    "${uv[@]}" install --python .venv/bin/python --no-deps --no-build-isolation -e ".[test]"
+    "${uv[@]}" install --python .venv/bin/python --no-deps --no-build-isolation -e ".[test,docs]"
     "${uv[@]}" check --python .venv/bin/python
 else
     "${pip[@]}" install --quiet --no-deps "${torch_src[@]}" -r "$LOCK"
-    "${pip[@]}" install --quiet --no-deps --no-build-isolation -e ".[test]"
+    "${pip[@]}" install --quiet --no-deps --no-build-isolation -e ".[test,docs]"
     "${pip[@]}" check
 fi

@@ -30,7 +30,8 @@ def locked() -> dict[str, str]:
 def _pyproject_requirements() -> list[Requirement]:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     reqs = [Requirement(r) for r in project["dependencies"]]
-    return reqs + [Requirement(r) for r in project["optional-dependencies"]["test"]]
+    extras = project["optional-dependencies"]
+    return reqs + [Requirement(r) for name in ("test", "docs") for r in extras[name]]
 
 
 def _applies(req: Requirement, extras: tuple[str, ...] = ("",)) -> bool:
