@@ -426,9 +426,12 @@ def render_episode_html(
         ValueError: no env known, or the policy does not fit the env.
     """
     import jax
-    from brax.io import html
 
+    from lightning_pdiff.envs import quiet_mjx_import
     from lightning_pdiff.evaluation.evaluator import reset_keys, setup_compilation_cache
+
+    quiet_mjx_import()
+    from brax.io import html
 
     path = Path(path)
     if path.exists() and not overwrite:

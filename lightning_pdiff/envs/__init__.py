@@ -11,6 +11,7 @@ from lightning_pdiff.envs.locomotion import (
     get_env_spec,
     import_brax_envs,
     make_env,
+    quiet_mjx_import,
 )
 
 __all__ = [
@@ -24,4 +25,5 @@ __all__ = [
     "get_env_spec",
     "import_brax_envs",
     "make_env",
+    "quiet_mjx_import",
 ]

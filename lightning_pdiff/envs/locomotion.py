@@ -116,30 +116,46 @@ def check_backend(backend: str, allow_contactless: bool = False) -> None:
 _EXPECTED_IMPORT_NOISE = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
 
+def quiet_mjx_import() -> None:
+    """Import ``mujoco.mjx.warp`` once with its "Failed to import warp" lines dropped, so that no later import of
+    Brax prints them: Brax imports mujoco-mjx, whose optional GPU backend (warp) prints them when it is absent, and
+    the spring and generalized pipelines never use it. Anything else it prints passes on, to the stream it was
+    printed to. Call it before anything that imports Brax; a second call does nothing.
+    """
+    import contextlib
+    import io
+    import sys
+
+    if "mujoco.mjx.warp" in sys.modules:
+        return
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            import mujoco.mjx.warp  # noqa: F401
+    except Exception:  # noqa: BLE001, S110 - a failing mjx import shows where Brax is imported, with its versions
+        pass
+    finally:
+        for captured, stream in ((out, sys.stdout), (err, sys.stderr)):
+            rest = [ln for ln in captured.getvalue().splitlines() if not ln.startswith(_EXPECTED_IMPORT_NOISE)]
+            if rest:
+                print("\n".join(rest), file=stream)
+
+
 def import_brax_envs() -> Any:
-    """``brax.envs``, imported without mujoco-mjx's "Failed to import warp" lines (warp is an optional GPU
-    backend that the spring and generalized pipelines never use). Anything else it prints is passed on.
+    """``brax.envs``, imported without mujoco-mjx's "Failed to import warp" lines (:func:`quiet_mjx_import`).
+    Every Brax import of this project goes through here or through :func:`quiet_mjx_import`.
 
     Raises:
         EnvBuildError: brax (or mujoco, jax under it) cannot be imported; the message names the versions.
         XlaFlagsError: ``XLA_FLAGS`` caps XLA at an instruction set it does not know (checked first, before Brax
             or JAX compiles anything).
     """
-    import contextlib
-    import io
-    import sys
-
     check_xla_flags()
-    captured = io.StringIO()
+    quiet_mjx_import()
     try:
-        with contextlib.redirect_stdout(captured):
-            from brax import envs as brax_envs
+        from brax import envs as brax_envs
     except Exception as e:  # noqa: BLE001 - any import failure here is an install problem
         raise EnvBuildError(install_hint(f"importing brax failed ({type(e).__name__}: {e})")) from e
-    finally:
-        rest = [ln for ln in captured.getvalue().splitlines() if not ln.startswith(_EXPECTED_IMPORT_NOISE)]
-        if rest:
-            print("\n".join(rest), file=sys.stdout)
     return brax_envs
 
 
