@@ -5,6 +5,11 @@
     pdiff sample --checkpoint ldm.ckpt --measures 0.3 0.7 --out policy.safetensors [--render episode.html]
     pdiff sample --checkpoint ldm_text.ckpt --text "run forward quickly" --out policy.safetensors
     pdiff sample --checkpoint ldm.ckpt --text "run forward quickly" --labels labels.json --text-via-measures ...
+    pdiff sample --checkpoint ldm.ckpt --measures 0.3 0.7 --best-of 16 --out policy.safetensors
+
+``--best-of K`` is Make-An-Agent's top-k protocol (:mod:`lightning_pdiff.evaluation.best_of`): K policies are
+sampled for the request and rolled out as one batch, and the one whose measured measures lie closest to the request
+is written; its measures and the distance are printed (and recorded in the file).
 
 The file opens with :func:`lightning_pdiff.load_policy` (torch and safetensors only). The env is recorded in it;
 it comes from ``--env/--backend/--episode-length`` where given, else from the archive the model was trained on.
@@ -16,6 +21,8 @@ import argparse
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from lightning_pdiff.cli.options import (
     add_env_mismatch_option,
@@ -73,8 +80,42 @@ def _via_measures(args: argparse.Namespace, loaded: Any, archive: Archive | None
 
 def _check_args(args: argparse.Namespace) -> None:
     check_sampling(args.num_steps, args.seed)
+    if args.best_of is not None:
+        if args.best_of < 1:
+            raise ValueError(f"--best-of must be at least 1, got {args.best_of}")
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+        if args.chunk_size is not None and args.chunk_size < 1:
+            raise ValueError(f"--chunk-size must be at least 1, got {args.chunk_size}")
     if args.render is not None and Path(args.render).resolve() == Path(args.out).resolve():
         raise ValueError("--render and --out name the same file")
+
+
+def _best_of(args: argparse.Namespace, loaded: Any, condition: dict[str, Any], env: dict[str, Any],
+             archive: Archive | None, settings: dict[str, Any]) -> Any:
+    """``--best-of K``: K samples rolled out as one batch, the closest to the request kept (warns when the request
+    lies far from every training elite)."""
+    from lightning_pdiff.evaluation.best_of import FAR_FROM_ELITES, best_of, nearest_elite_distance
+    from lightning_pdiff.evaluation.evaluator import Evaluator
+
+    if "measures" not in condition:
+        raise ValueError(f"{loaded.path}: --best-of keeps the policy whose measured measures are closest to the "
+                         "request, so it needs measures (--measures, or --text with --text-via-measures)")
+    request = condition["measures"]
+    if archive is not None:
+        lower, upper = archive.grid.lower, archive.grid.upper
+        gap = nearest_elite_distance(request, np.asarray(archive.measures), lower, upper)
+        if gap > FAR_FROM_ELITES:
+            print(f"pdiff: warning: the request lies {gap:.3f} from the nearest training elite (measures scaled to "
+                  f"the grid bounds; more than {FAR_FROM_ELITES:g}): the model never saw such a behaviour",
+                  file=sys.stderr)
+    else:
+        lower, upper = (0.0,) * len(request), (1.0,) * len(request)
+    evaluator = Evaluator(env["name"], loaded.model.policy_spec, num_policies=args.best_of,
+                          num_episodes=args.episodes, episode_length=env["episode_length"], backend=env["backend"],
+                          chunk_size=args.chunk_size)
+    sampling = {k: v for k, v in settings.items() if k != "seed"}
+    return best_of(loaded.model, request, args.best_of, evaluator, lower, upper, seed=args.seed, **sampling)
 
 
 def cmd_sample(args: argparse.Namespace) -> int:
@@ -110,18 +151,43 @@ def cmd_sample(args: argparse.Namespace) -> int:
         _warn_outside_grid(condition["measures"], archive)
 
     settings = dict(seed=args.seed, guidance_scale=args.guidance_scale, num_steps=args.num_steps, sampler=args.sampler)
-    generated = generate_policy(loaded, condition, **settings)
     spec = loaded.model.policy_spec
-    save_policy(out, spec, generated.params[0], generated.obs_mean[0], generated.obs_var[0],
-                metadata=policy_metadata(loaded, condition, env, **settings), overwrite=args.overwrite)
+    metadata = policy_metadata(loaded, condition, env, **settings)
+    if args.best_of is None:
+        generated = generate_policy(loaded, condition, **settings)
+        params, obs_mean, obs_var = generated.params[0], generated.obs_mean[0], generated.obs_var[0]
+    else:
+        import torch
+
+        chosen = _best_of(args, loaded, condition, env, archive, settings)
+        i = chosen.chosen
+        params, obs_mean, obs_var = (torch.from_numpy(a[i]) for a in (chosen.params, chosen.obs_mean, chosen.obs_var))
+        metadata["best_of"] = {**chosen.record(), "episodes": args.episodes, "eval_seed": args.seed}
+    save_policy(out, spec, params, obs_mean, obs_var, metadata=metadata, overwrite=args.overwrite)
     print(f"wrote {out}: {spec.describe()}, {spec.num_params:,} parameters, for {env['name']}/{env['backend']}, "
           f"conditioned on {_describe(condition)}")
+    if args.best_of is not None:
+        _print_best_of(chosen, args.episodes, env["episode_length"])
 
     if args.render is not None:
         episode = render_episode_html(load_policy(out), args.render, seed=args.seed, overwrite=args.overwrite)
         print(f"wrote {episode.path}: one episode of {env['name']}/{env['backend']}, return "
               f"{episode.episode_return:.2f}, length {episode.length} of {env['episode_length']} steps")
     return 0
+
+
+def _print_best_of(chosen: Any, episodes: int, episode_length: int) -> None:
+    i = chosen.chosen
+    if not np.isfinite(chosen.distances[i]):
+        print(f"pdiff: warning: none of the {chosen.k} policies gave finite measures; wrote the first",
+              file=sys.stderr)
+        return
+    measured = " ".join(f"{m:.3f}" for m in chosen.measures[i])
+    others = " ".join(f"{d:.3f}" for d in chosen.distances)
+    print(f"best of {chosen.k}: policy {i} measured measures {measured}, distance {chosen.distances[i]:.3f} to the "
+          f"request (measures scaled to the grid bounds), return {chosen.objectives[i]:.2f}, "
+          f"{'alive' if chosen.alive[i] else 'fell'} at step {episode_length} ({episodes} episodes); "
+          f"distances of the {chosen.k}: {others}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -143,5 +209,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", help="Brax backend (default: the training archive's)")
     p.add_argument("--episode-length", type=episode_steps,
                    help="episode length, a positive number of steps (default: the training archive's)")
+    p.add_argument("--best-of", type=int, metavar="K",
+                   help="Make-An-Agent's top-k protocol: sample K policies for the measures, roll them out in one "
+                   "batch and keep the one whose measured measures lie closest to the request (printed with the "
+                   "distance, measures scaled to the grid bounds); warns when the request lies farther than 0.1 "
+                   "from every training elite")
+    p.add_argument("--episodes", type=int, default=4,
+                   help="with --best-of: episodes per policy, from --seed's reset keys (default 4)")
+    p.add_argument("--chunk-size", type=int,
+                   help="with --best-of: policies per compiled rollout call (default: from memory)")
     add_env_mismatch_option(p)
     p.set_defaults(func=cmd_sample)
