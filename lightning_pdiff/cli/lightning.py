@@ -241,7 +241,8 @@ class PdiffCLI(LightningCLI):
         return self.config[self.subcommand].trainer if self.subcommand else self.config.trainer
 
 
-def build_cli(args: Sequence[str] | None = None, run: bool = True, exit_on_error: bool = True) -> LightningCLI:
+def build_cli(args: Sequence[str] | None = None, run: bool = True, exit_on_error: bool = True,
+              callbacks: Sequence[L.Callback] = ()) -> LightningCLI:
     """Build (and by default run) the training CLI.
 
     Args:
@@ -249,6 +250,8 @@ def build_cli(args: Sequence[str] | None = None, run: bool = True, exit_on_error
         run: Run the subcommand.
         exit_on_error: Print jsonargparse's usage and error and exit on a parse error (as LightningCLI does);
             False raises ``argparse.ArgumentError`` instead (``pdiff`` prints it on one line).
+        callbacks: Callbacks the trainer gets besides the config's (not part of the config: ``pdiff distill``'s
+            progress lines).
     """
     # Lightning's own use of torch's deprecated `LeafSpec` (torch 2.13) warns on every fit: not ours to act on, so
     # silenced at that one source module and nowhere else.
@@ -266,4 +269,5 @@ def build_cli(args: Sequence[str] | None = None, run: bool = True, exit_on_error
         parser_kwargs={"parser_mode": "omegaconf", "exit_on_error": exit_on_error},
         args=list(args) if args is not None else None,
         run=run,
+        trainer_defaults={"callbacks": list(callbacks)} if callbacks else None,
     )
