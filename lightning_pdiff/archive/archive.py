@@ -405,6 +405,7 @@ class Archive:
             "obs_dim": self.spec.obs_dim,
             "action_dim": self.spec.action_dim,
             "hidden_sizes": list(self.spec.hidden_sizes),
+            "activation": self.spec.activation,
             "num_params": self.spec.num_params,
             "coverage": self.coverage,
             "objective_min": float(obj.min()) if len(obj) else None,

@@ -6,7 +6,9 @@ Supported inputs:
 - PPGA's pickled DataFrames (pyribs 0.4 layout: ``index, measure_i, objective, solution_i, metadata`` where
   ``metadata`` is ``{"traj_length": ..., "obs_normalizer": <state dict or NormalizeObservation object>}``);
 - pyribs >= 0.7 data: a pickled archive object, a pickled ``ArchiveDataFrame`` (``measures_i, objective,
-  solution_i, index, threshold, <extra>_i``), or the same DataFrame saved as CSV (no pickle involved).
+  solution_i, index, threshold, <extra>_i``), or the same DataFrame saved as CSV (no pickle involved);
+- QDax repertoires (:mod:`lightning_pdiff.archive.qdax`): the four ``.npy`` files of QDax 0.4's
+  ``repertoire.save``, or an ``.npz`` of the same fields, with the policy network stated by the caller.
 
 Pickles run arbitrary code when opened, so they are read only when the caller passes ``trust_pickle=True``.
 """
@@ -33,6 +35,7 @@ from lightning_pdiff.archive.archive import (
     check_env_shapes,
 )
 from lightning_pdiff.archive.native import is_native, load_archive_native
+from lightning_pdiff.archive.qdax import load_qdax, qdax_files
 from lightning_pdiff.archive.spec import PolicySpec
 
 #: Observation and action sizes of the Brax v1 envs PPGA's archives were made on.
@@ -55,20 +58,28 @@ def load_archive(
     backend: str | None = None,
     episode_length: int | None = None,
     grid_dims: Sequence[int] | None = None,
-    hidden_sizes: Sequence[int] = (128, 128),
+    hidden_sizes: Sequence[int] | None = None,
+    activation: Literal["tanh", "relu"] | None = None,
+    final_activation: Literal["none", "tanh"] | None = None,
     nonfinite: Literal["raise", "drop"] = "raise",
     mmap: bool = True,
 ) -> Archive:
     """Read any supported archive file and validate it.
 
     Args:
-        path: Native ``.safetensors``, a PPGA/pyribs pickle, or a pyribs DataFrame CSV.
+        path: Native ``.safetensors``, a PPGA/pyribs pickle, a pyribs DataFrame CSV, or a QDax repertoire (an
+            ``.npz``, or the folder, ``save`` prefix or one file of QDax 0.4's four ``.npy`` files).
         trust_pickle: Allow unpickling (runs code from the file: only for files you trust).
         env: Env name for files that do not record it (PPGA, pyribs); overrides nothing in native files.
-        backend: Backend for files that do not record it (PPGA default ``brax-v1``; pyribs default ``spring``).
+        backend: Backend for files that do not record it (PPGA and QDax 0.4 ``.npy`` default ``brax-v1``; pyribs
+            and QDax ``.npz`` default ``spring``).
         episode_length: Episode length for files that do not record it (default 1000); positive.
         grid_dims: Grid for files that do not record it (default: the paper's grid for ``env``).
-        hidden_sizes: Hidden widths of the policies, for files that do not record them.
+        hidden_sizes: Hidden widths of the policies, for files that do not record them (PPGA and pyribs default
+            ``(128, 128)``; QDax: required).
+        activation: Hidden nonlinearity of the policies, for files that do not record it (PPGA and pyribs default
+            ``"tanh"``; QDax: required, its MLP's default is ``"relu"``).
+        final_activation: QDax: the MLP's ``final_activation``, required; only ``"none"`` can be read.
         nonfinite: ``"raise"`` on NaN/Inf values, or ``"drop"`` those elites with a warning.
         mmap: Memory-map native archives' parameters.
 
@@ -82,13 +93,19 @@ def load_archive(
         raise ValueError(f"episode_length: {episode_length} is not a positive number of steps (leave it out to use "
                          "the file's, or 1000 where the file does not say)")
     p = Path(path)
+    qdax = qdax_files(p)
+    if qdax is not None:
+        archive = load_qdax(p, env=env, backend=backend, episode_length=episode_length, grid_dims=grid_dims,
+                            hidden_sizes=hidden_sizes, activation=activation, final_activation=final_activation)
+        check_env_shapes(archive)
+        return archive.validate(nonfinite=nonfinite)
     if not p.exists():
         raise ArchiveError(f"{p}: no such file" + ("" if p.is_absolute() else f" (relative to {Path.cwd()})"))
     if p.is_dir():
         raise ArchiveError(f"{p}: is a directory, expected an archive file")
     if p.stat().st_size == 0:
         raise ArchiveError(f"{p}: file is empty")
-    hints = _Hints(env, backend, episode_length, grid_dims, tuple(hidden_sizes))
+    hints = _Hints(env, backend, episode_length, grid_dims, tuple(hidden_sizes or (128, 128)), activation or "tanh")
 
     with open(p, "rb") as f:
         magic = f.read(1)
@@ -101,7 +118,8 @@ def load_archive(
     elif magic == _PICKLE_MAGIC or p.suffix in (".pkl", ".pickle", ".pd"):
         archive = _from_pickle(p, trust_pickle, hints)
     else:
-        raise ArchiveError(f"{p}: unrecognised archive format (expected .safetensors, .csv or a pickle)")
+        raise ArchiveError(f"{p}: unrecognised archive format (expected .safetensors, .csv, a pickle, or a QDax "
+                           "repertoire: an .npz or genotypes.npy and its siblings)")
     check_env_shapes(archive)
     return archive.validate(nonfinite=nonfinite)
 
@@ -116,10 +134,11 @@ class _Hints:
         episode_length: int | None,
         grid_dims: Sequence[int] | None,
         hidden_sizes: tuple[int, ...],
+        activation: Literal["tanh", "relu"] = "tanh",
     ) -> None:
         self.env, self.backend, self.episode_length = env, backend, episode_length
         self.grid_dims = tuple(grid_dims) if grid_dims else None
-        self.hidden_sizes = hidden_sizes
+        self.hidden_sizes, self.activation = hidden_sizes, activation
 
     def env_info(self, default_backend: str) -> EnvInfo | None:
         if self.env is None:
@@ -365,7 +384,7 @@ def _assemble(
     else:
         obs_dim = _obs_dim_for_env(hints.env, path)
     try:
-        spec = PolicySpec.infer(num_params, obs_dim, hints.hidden_sizes)
+        spec = PolicySpec.infer(num_params, obs_dim, hints.hidden_sizes, activation=hints.activation)
     except ValueError as e:
         raise ArchiveError(f"{path}: {e}") from None
 

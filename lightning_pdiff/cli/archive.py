@@ -18,8 +18,11 @@ from lightning_pdiff.cli.options import PositiveInts, add_read_options, env_name
 def cmd_info(args: argparse.Namespace) -> int:
     archive = read(args, args.path)
     summary = archive.summary()
-    summary["file_bytes"] = Path(args.path).stat().st_size
-    summary["sha256"] = file_sha256(args.path)
+    from lightning_pdiff.archive.qdax import archive_files
+
+    files = archive_files(args.path)
+    summary["file_bytes"] = sum(f.stat().st_size for f in files)
+    summary["sha256"] = file_sha256(*files)
     summary["content_sha256"] = archive.content_sha256()
     if args.json:
         print(json.dumps(summary))
@@ -31,7 +34,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"{'x'.join(map(str, summary['grid_dims']))} grid)",
         f"measures      {summary['measure_dim']} dims",
         f"policy        obs {summary['obs_dim']}, act {summary['action_dim']}, hidden "
-        f"{'x'.join(map(str, summary['hidden_sizes']))}, {summary['num_params']:,} parameters",
+        f"{'x'.join(map(str, summary['hidden_sizes']))} ({summary['activation']}), {summary['num_params']:,} parameters",
         f"objective     min {summary['objective_min']:.2f}  mean {summary['objective_mean']:.2f}  "
         f"max {summary['objective_max']:.2f}",
         f"QD score      {summary['qd_score_pyribs']:,.1f} (sum of objectives)"
@@ -39,7 +42,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"env           {env['name']} / {env['backend']} / {env['episode_length']} steps" if env else "env           unknown",
         f"labels        {'yes' if summary['has_labels'] else 'no'}",
         f"size          {summary['file_bytes']:,} bytes on disk, {summary['array_bytes']:,} bytes as float32",
-        f"sha256        {summary['sha256']} (the file; it also records the generator's timings)",
+        f"sha256        {summary['sha256']} " + (
+            "(the file; it also records the generator's timings)" if len(files) == 1 else
+            f"(the files {', '.join(f.name for f in files)}, one after another)"),
         f"content       {summary['content_sha256']} (SHA-256 of the elites, measures, objectives and normalisers:"
         " equal for a bit-exact regeneration)",
     ]
@@ -47,15 +52,17 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def file_sha256(path: str | Path, block: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes (hex). An archive file also holds the generator's wall-clock history, so a regenerated
-    archive is checked with :meth:`Archive.content_sha256` instead."""
+def file_sha256(*paths: str | Path, block: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes (hex), or of several files' bytes one after another. An archive file also holds the
+    generator's wall-clock history, so a regenerated archive is checked with :meth:`Archive.content_sha256`
+    instead."""
     import hashlib
 
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
+    for path in paths:
+        with open(path, "rb") as f:
+            while chunk := f.read(block):
+                h.update(chunk)
     return h.hexdigest()
 
 

@@ -102,8 +102,15 @@ def add_read_options(p: argparse.ArgumentParser) -> None:
                    help="episode length (positive), if the file does not say")
     p.add_argument("--grid-dims", action=PositiveInts, metavar="N",
                    help="grid cells per measure, if the file does not say (after the file arguments)")
-    p.add_argument("--hidden-sizes", action=PositiveInts, default=[128, 128], metavar="H",
-                   help="policy hidden widths (after the file arguments)")
+    p.add_argument("--hidden-sizes", action=PositiveInts, metavar="H",
+                   help="policy hidden widths, for files that do not record them (default 128 128; QDax files: "
+                        "required; after the file arguments)")
+    p.add_argument("--activation", choices=("relu", "tanh"),
+                   help="policy hidden nonlinearity, for files that do not record it (default tanh; QDax files: "
+                        "required, relu is its MLP's default)")
+    p.add_argument("--final-activation", choices=("none", "tanh"),
+                   help="QDax files: the MLP's final_activation (required; only none can be read, a tanh output "
+                        "is not the project's clipped linear one)")
     p.add_argument("--drop-nonfinite", action="store_true", help="drop elites with NaN/Inf values instead of failing")
 
 
@@ -115,7 +122,9 @@ def read_options(args: argparse.Namespace) -> dict[str, Any]:
         backend=args.backend,
         episode_length=args.episode_length,
         grid_dims=args.grid_dims,
-        hidden_sizes=tuple(args.hidden_sizes),
+        hidden_sizes=tuple(args.hidden_sizes) if args.hidden_sizes else None,
+        activation=args.activation,
+        final_activation=args.final_activation,
         nonfinite="drop" if args.drop_nonfinite else "raise",
     )
 

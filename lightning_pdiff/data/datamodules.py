@@ -175,6 +175,12 @@ class ArchiveDataModule(L.LightningDataModule):
         env: Env name for files that do not record it.
         grid_dims: Grid for files that do not record it.
         labels_path: Optional JSON ``{elite index: label}`` overriding the archive's labels.
+        policy_hidden_sizes: Policy hidden widths, for files that do not record them (required for a QDax
+            repertoire; :func:`~lightning_pdiff.archive.load_archive`'s ``hidden_sizes``, named apart from the
+            model's ``hidden_sizes``, which the archive's policies set).
+        policy_activation: Policy hidden nonlinearity, for files that do not record it (required for a QDax
+            repertoire).
+        policy_final_activation: A QDax repertoire's MLP ``final_activation`` (required for one; only ``"none"``).
     """
 
     with_labels: bool = False
@@ -193,6 +199,9 @@ class ArchiveDataModule(L.LightningDataModule):
         env: str | None = None,
         grid_dims: list[int] | None = None,
         labels_path: str | None = None,
+        policy_hidden_sizes: list[int] | None = None,
+        policy_activation: Literal["tanh", "relu"] | None = None,
+        policy_final_activation: Literal["none", "tanh"] | None = None,
     ) -> None:
         super().__init__()
         if batch_size <= 0:
@@ -218,7 +227,8 @@ class ArchiveDataModule(L.LightningDataModule):
         self.val_fraction = val_fraction
         self.split_seed = split_seed
         self.archive = load_archive(
-            archive_path, trust_pickle=trust_pickle, nonfinite=nonfinite, env=env, grid_dims=grid_dims
+            archive_path, trust_pickle=trust_pickle, nonfinite=nonfinite, env=env, grid_dims=grid_dims,
+            hidden_sizes=policy_hidden_sizes, activation=policy_activation, final_activation=policy_final_activation,
         )
         if self.archive.env is not None:
             # The env the model is trained for: the evaluation commands refuse an archive of another env.
@@ -320,10 +330,14 @@ class LatentDataModule(ArchiveDataModule):
         labels_path: str | None = None,
         use_labels: bool = False,
         load_policies: bool = True,
+        policy_hidden_sizes: list[int] | None = None,
+        policy_activation: Literal["tanh", "relu"] | None = None,
+        policy_final_activation: Literal["none", "tanh"] | None = None,
     ) -> None:
         super().__init__(
             archive_path, batch_size, num_workers, val_fraction, split_seed, trust_pickle, nonfinite, env,
-            grid_dims, labels_path,
+            grid_dims, labels_path, policy_hidden_sizes=policy_hidden_sizes, policy_activation=policy_activation,
+            policy_final_activation=policy_final_activation,
         )
         self.with_labels = use_labels
         self.with_policies = load_policies
