@@ -215,6 +215,11 @@ def test_the_data_modules_read_it_through_the_normal_loader():
     np.testing.assert_array_equal(batch["params"].numpy(), dm.archive.params[batch["index"].numpy()])
     with pytest.raises(ArchiveError, match="does not record its network"):
         PolicyDataModule(str(CVT), env="walker2d")
+    # `pdiff fit` merges the data module's hparams with the model's, whose policy sizes the archive sets: a
+    # shared name with another value ([5, 4] against (5, 4)) would stop the fit before its first step.
+    from lightning_pdiff.cli.lightning import DATA_LINKS
+
+    assert not set(dm.hparams) & set(DATA_LINKS)
 
 
 # ---------------------------------------------------------------------------------------------- bad input
