@@ -12,6 +12,12 @@ Layout (format version 1, and 2 for a compressed file):
 - ``__metadata__``: ``{"format": "lightning_pdiff.archive", "format_version": "1", "archive": <JSON>}`` where the
   JSON holds the policy spec, grid, env, labels and free-form metadata.
 
+Per-elite facts beyond the arrays above are ``extra.<name>`` arrays of numbers. One has a fixed meaning: the
+origin of each elite, ``extra.origin`` (uint8), an index into :data:`ORIGINS` (``archive``: an elite of the archive a
+run started from, ``model``: a policy the generative model made, ``emitter``: a QD emitter's), which the file also
+lists as ``metadata["origins"]``. It is optional, and older files do not have it: :func:`elite_origins` reads their
+elites as ``archive``. Readers that do not know it see one more extra array.
+
 Compressed files (``compress=True``, format version 2) store ``params`` as one ``params.lzma`` U8 tensor and its
 codec in ``__metadata__["params_codec"]``. The codec is lossless and is chosen for policy parameters:
 
@@ -65,6 +71,27 @@ _NP_DTYPES = {v: k for k, v in _DTYPES.items()}
 _FLOAT_ARRAYS = ("params", "measures", "objectives", "obs_mean", "obs_var")
 _CHUNK_ROWS = 4096
 _MAX_HEADER = 100 * 1024 * 1024
+
+
+#: Where an elite came from, by its code in ``extra.origin`` (module docstring).
+ORIGINS = ("archive", "model", "emitter")
+
+
+def elite_origins(archive: Archive) -> list[str]:
+    """Each elite's origin (:data:`ORIGINS`): ``extras["origin"]`` named, or ``archive`` for every elite of an archive
+    that does not record it.
+
+    Raises:
+        ArchiveError: codes outside :data:`ORIGINS`.
+    """
+    codes = archive.extras.get("origin")
+    if codes is None:
+        return ["archive"] * len(archive)
+    codes = np.asarray(codes, np.int64)
+    if len(codes) and (codes.min() < 0 or codes.max() >= len(ORIGINS)):
+        raise ArchiveError(f"{archive.source or 'archive'}: extra.origin holds codes outside 0..{len(ORIGINS) - 1} "
+                           f"({', '.join(ORIGINS)})")
+    return [ORIGINS[c] for c in codes]
 
 
 def is_native(path: str | os.PathLike) -> bool:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -108,15 +110,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         print(f"resumed {config.algorithm_name} from {gen.checkpoint_path} at iteration {iteration} of "
               f"{config.iterations} ({elites} elites)", flush=True)
 
-    def kept() -> str | None:
-        if gen.checkpointed is None:
-            return None
-        iteration, elites = gen.checkpointed
-        return f"the checkpoint {gen.checkpoint_path} (iteration {iteration} of {config.iterations}, {elites} elites)"
-
-    progress = interrupt.current()
-    progress.keep(kept)
-    progress.go_on(lambda: f"run {progress.command} with --resume" if gen.checkpointed else None)
+    _keep_checkpoint(gen, lambda iteration, elites: f"iteration {iteration} of {config.iterations}, {elites} elites")
     archive = gen.run()
     state = archive.metadata["generator_state"]
     alive = archive.metadata["history"][-1]["alive_share"]
@@ -124,6 +118,53 @@ def cmd_generate(args: argparse.Namespace) -> int:
         f"wrote {args.out}: {len(archive)} elites, coverage {archive.coverage:.3f}, "
         f"QD score {archive.qd_score('ppga'):.1f} (PPGA offset), {alive:.1%} alive at step "
         f"{args.episode_length}, {state['evaluations']} evaluations in {state['elapsed_s']:.0f} s"
+    )
+    return 0
+
+
+def _keep_checkpoint(run: Any, describe: Callable[[int, int], str]) -> None:
+    """Ctrl-C or SIGTERM keeps ``run``'s checkpoint (``run.checkpointed``: ``None``, or two numbers that
+    ``describe`` words): say which, and that ``--resume`` goes on from it."""
+    progress = interrupt.current()
+    progress.keep(lambda: None if run.checkpointed is None else
+                  f"the checkpoint {run.checkpoint_path} ({describe(*run.checkpointed)})")
+    progress.go_on(lambda: f"run {progress.command} with --resume" if run.checkpointed else None)
+
+
+def cmd_grow(args: argparse.Namespace) -> int:
+    from lightning_pdiff.archive.native import elite_origins
+    from lightning_pdiff.cli.options import check_sampling, read_options
+    from lightning_pdiff.qd.grow import ArchiveGrower, GrowConfig
+
+    check_destination(args.out, overwrite=True)  # --resume/--overwrite decide about an existing file
+    check_sampling(args.num_steps, args.seed)
+    config = GrowConfig(
+        evaluations=args.evaluations, batch_size=args.batch_size, episodes=args.episodes, targets=args.targets,
+        weak_share=args.weak_share, weak_quantile=args.weak_quantile,
+        sources=("model", "cma_mae") if args.mix else ("model",), seed=args.seed,
+        checkpoint_every=args.checkpoint_every, guidance_scale=args.guidance_scale, num_steps=args.num_steps,
+        sampler=args.sampler, num_emitters=args.num_emitters, sigma0=args.sigma0, chunk_size=args.chunk_size,
+        devices=args.devices,
+    )
+    grower = ArchiveGrower(config, args.archive, args.checkpoint, args.out, resume=args.resume,
+                           overwrite=args.overwrite, allow_env_mismatch=args.allow_env_mismatch,
+                           **read_options(args))
+    if grower.checkpointed is not None:
+        done, elites = grower.checkpointed
+        print(f"resumed growing from {grower.checkpoint_path} at {done} of {config.evaluations} evaluations "
+              f"({elites} elites)", flush=True)
+    _keep_checkpoint(grower, lambda done, elites: f"{done} of {config.evaluations} evaluations, {elites} elites")
+    archive = grower.run()
+    start, t = grower.start_row, grower.totals
+    counts = {o: 0 for o in ("archive", "model", "emitter")}
+    for origin in elite_origins(archive):
+        counts[origin] += 1
+    print(
+        f"wrote {args.out}: {len(archive)} elites ({counts['archive']} from the archive, {counts['model']} from the "
+        f"model, {counts['emitter']} from the emitters), coverage {archive.coverage:.3f} (was {start['coverage']:.3f}), "
+        f"QD score {archive.qd_score('ppga'):.1f} (was {start['qd_score']:.1f}, PPGA offset); {grower.evaluations} "
+        f"evaluations: {t['new_cells']} new cells, {t['improved']} better elites, hit rate {grower.hit_rate:.3f} "
+        f"({t['hits']} of {t['empty_requests']} requested empty cells filled by their policy)"
     )
     return 0
 
@@ -225,6 +266,44 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--float16", action="store_true",
                      help="store parameters as float16 (candidates are rounded before evaluation)")
     gen.set_defaults(func=cmd_generate)
+
+    from lightning_pdiff.cli.options import add_env_mismatch_option, add_sampling_options
+
+    grow = asub.add_parser(
+        "grow", help="fill the cells an archive lacks with policies its LDM generates for them (survivors only)",
+        description="Ask a measure-conditioned LDM for policies at the measures of empty cells (and of cells whose "
+        "elite is weak), evaluate them as `archive generate` does (mean over --episodes, only policies alive at the "
+        "end of every episode enter), and write the grown archive with each elite's origin (archive, model, "
+        "emitter). Checkpoints and --resume as `archive generate`.")
+    grow.add_argument("--checkpoint", required=True, help="a measure-conditioned LDM checkpoint (pdiff fit)")
+    grow.add_argument("--archive", required=True, help="the archive to grow (it must record its env)")
+    grow.add_argument("--evaluations", type=int, required=True, help="candidates to evaluate in all (exact)")
+    grow.add_argument("--out", required=True, help="the grown archive (native format)")
+    grow.add_argument("--batch-size", type=int, default=64, help="candidates per iteration")
+    grow.add_argument("--episodes", type=int, default=2, help="episodes per candidate (scored by the mean)")
+    grow.add_argument("--targets", choices=["neighbours", "frontier", "uniform"], default="neighbours",
+                      help="which empty cells to ask for: the nearest empty cell of a random elite (neighbours), the "
+                      "empty cells touching filled ones (frontier), or any empty cell (uniform)")
+    grow.add_argument("--weak-share", type=float, default=0.25,
+                      help="share of each batch asked at the cells of weak elites (default 0.25)")
+    grow.add_argument("--weak-quantile", type=float, default=0.25,
+                      help="an elite is weak below this quantile of the objectives, or when it fell (default 0.25)")
+    grow.add_argument("--mix", action="store_true",
+                      help="alternate the model's batches with CMA-MAE emitters started from the best elite")
+    grow.add_argument("--num-emitters", type=int, default=2, help="--mix: CMA-MAE emitters sharing a batch")
+    grow.add_argument("--sigma0", type=float, default=0.02, help="--mix: the ES's initial step size")
+    grow.add_argument("--seed", type=int, default=0, help="seed of the targets, the sampling and the reset keys")
+    add_sampling_options(grow)
+    grow.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
+    grow.add_argument("--chunk-size", type=int, help="policies per compiled rollout call (default: from memory)")
+    grow.add_argument("--devices", type=int, default=1, help="CPU devices to spread each batch over")
+    grow.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint (OUT.ckpt.safetensors)")
+    grow.add_argument("--overwrite", action="store_true",
+                      help="replace OUT, and start again over an unfinished run's checkpoint; without --resume or "
+                      "--overwrite an existing checkpoint is refused")
+    add_env_mismatch_option(grow)
+    add_read_options(grow)
+    grow.set_defaults(func=cmd_grow)
 
     lab = asub.add_parser("label", help="label every elite with a text description of its behaviour (rollouts)")
     lab.add_argument("archive")

@@ -186,9 +186,43 @@ def initial_policies(spec: PolicySpec, n: int, seed: int) -> np.ndarray:
     return out
 
 
-def _eval_seed(seed: int, iteration: int) -> int:
-    # Distinct, reproducible reset keys per iteration (kept below 2**32 for the evaluator).
+def eval_seed(seed: int, iteration: int) -> int:
+    """The evaluator seed of a run's iteration: distinct, reproducible reset keys per iteration (below 2**32)."""
     return int((seed * 1_000_003 + iteration * 7_919 + 1) % (2**32 - 1))
+
+
+def checkpoint_path_of(out: Path) -> Path:
+    """Where a run writing ``out`` keeps its checkpoint: ``out`` without ``.safetensors``, plus
+    ``.ckpt.safetensors``."""
+    return out.with_name(out.name.removesuffix(".safetensors") + ".ckpt.safetensors")
+
+
+def refuse_unfinished_run(out: Path, checkpoint: Path, resume: bool, overwrite: bool) -> bool:
+    """Whether a run writing ``out`` resumes from ``checkpoint``, refusing what would lose work.
+
+    A resumed run replaces the archive it is continuing; anything else needs ``overwrite``. Without its checkpoint,
+    ``resume`` would start over and replace a finished archive, so that is refused too. A fresh run would write its
+    first checkpoint over the one an unfinished (killed) run left: refused without ``resume`` or ``overwrite``.
+
+    Raises:
+        FileExistsError: one line naming the file and what to pass.
+    """
+    resuming = resume and checkpoint.exists()
+    if out.exists() and not overwrite and not resuming:
+        extra = f" and its checkpoint {checkpoint} is missing, so --resume cannot continue it" if resume else ""
+        raise FileExistsError(f"{out}: already exists{extra} (pass --overwrite to replace it)")
+    if checkpoint.exists() and not resume and not overwrite:
+        raise FileExistsError(
+            f"{checkpoint}: the checkpoint of an unfinished run of {out} exists (pass --resume to go on from it, or "
+            "--overwrite to start again and replace it)")
+    return resuming
+
+
+def settings_difference(saved: dict[str, Any], wanted: dict[str, Any]) -> str:
+    """The settings in which a checkpoint (``saved``) and a run (``wanted``) differ, for a refusal (``""``: none)."""
+    changed = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
+    return ", ".join(f"{k}: {saved.get(k, 'unset')!r} in the checkpoint, {wanted.get(k, 'unset')!r} now"
+                     for k in changed[:3]) + (f", and {len(changed) - 3} more" if len(changed) > 3 else "")
 
 
 class ArchiveGenerator:
@@ -210,19 +244,8 @@ class ArchiveGenerator:
     ) -> None:
         self.config = config
         self.out = Path(out)
-        self.checkpoint_path = self.out.with_name(self.out.name.removesuffix(".safetensors") + ".ckpt.safetensors")
-        resuming = resume and self.checkpoint_path.exists()
-        # A resumed run replaces the archive it is continuing; anything else needs --overwrite. Without its
-        # checkpoint, --resume would start over and replace a finished archive, so that is refused too.
-        if self.out.exists() and not overwrite and not resuming:
-            extra = f" and its checkpoint {self.checkpoint_path} is missing, so --resume cannot continue it" \
-                if resume else ""
-            raise FileExistsError(f"{self.out}: already exists{extra} (pass --overwrite to replace it)")
-        # A fresh run would write its first checkpoint over the one an unfinished (killed) run left.
-        if self.checkpoint_path.exists() and not resume and not overwrite:
-            raise FileExistsError(
-                f"{self.checkpoint_path}: the checkpoint of an unfinished run of {self.out} exists (pass --resume to go "
-                "on from it, or --overwrite to start again and replace it)")
+        self.checkpoint_path = checkpoint_path_of(self.out)
+        resuming = refuse_unfinished_run(self.out, self.checkpoint_path, resume, overwrite)
         from lightning_pdiff.envs import get_env_spec
         from lightning_pdiff.evaluation.evaluator import Evaluator
 
@@ -317,9 +340,7 @@ class ArchiveGenerator:
             raise ArchiveError(f"{path}: is not a generator checkpoint (no generator_state); refusing to resume "
                                "from it (pass --overwrite to start a new run in its place)")
         if saved != wanted:
-            changed = sorted(k for k in saved.keys() | wanted.keys() if saved.get(k) != wanted.get(k))
-            shown = ", ".join(f"{k}: {saved.get(k, 'unset')!r} in the checkpoint, {wanted.get(k, 'unset')!r} now"
-                              for k in changed[:3]) + (f", and {len(changed) - 3} more" if len(changed) > 3 else "")
+            shown = settings_difference(saved, wanted)
             raise ArchiveError(f"{path}: checkpoint was made with different settings ({shown}); refusing to resume "
                                "from it (rerun with the checkpoint's settings, or pass --overwrite to start afresh)")
         fields = dict(
@@ -351,7 +372,7 @@ class ArchiveGenerator:
         b = len(solutions)
         mean = np.broadcast_to(self.obs_stats.mean.astype(np.float32), (b, self.spec.obs_dim))
         var = np.broadcast_to(self.obs_stats.var.astype(np.float32), (b, self.spec.obs_dim))
-        seed = _eval_seed(self.config.seed, self.iteration)
+        seed = eval_seed(self.config.seed, self.iteration)
         res = self.evaluator.evaluate(solutions, mean, var, seed=seed)
         objective = res.objectives.copy()
         measures = np.nan_to_num(res.measures, nan=0.0)
