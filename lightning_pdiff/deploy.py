@@ -10,14 +10,13 @@
   "metadata": <JSON>}``, where the free-form metadata records how the policy was made (env, condition, seed,
   guidance, source checkpoint).
 
-:func:`render_episode_html` rolls one episode of a loaded policy in Brax and writes Brax's HTML viewer; it is
-the only function here that imports JAX, and only when called.
+:func:`render_episode_html` rolls one episode of a loaded policy in Brax and writes an offline HTML replay
+(:mod:`lightning_pdiff.replay`); it is the only function here that imports JAX, and only when called.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -30,7 +29,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as safetensors_bytes
 
 from lightning_pdiff.archive import files
-from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec, normalize_obs
+from lightning_pdiff.archive.spec import PolicySpec, normalize_obs
 
 if TYPE_CHECKING:  # a policy file is read with torch and safetensors only: no Lightning, no JAX
     from lightning_pdiff.models.loading import LoadedModel
@@ -330,12 +329,14 @@ class RenderedEpisode:
         episode_return: Sum of rewards up to and including the first ``done`` (the evaluator's return).
         length: Steps up to and including the first ``done`` (at most the episode length).
         env: Env name, backend and episode length used.
+        measures: Feet-contact fractions over those steps.
     """
 
     path: Path
     episode_return: float
     length: int
     env: dict[str, Any]
+    measures: tuple[float, ...] = ()
 
 
 def _env_settings(
@@ -353,47 +354,6 @@ def _env_settings(
     return {"name": str(name), "backend": backend, "episode_length": length}
 
 
-def _jax_layers(policy: DeployedPolicy) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``(W^T [in, out], b)`` per linear layer, as float32 numpy arrays."""
-    linears = [m for m in policy.actor_mean if isinstance(m, torch.nn.Linear)]
-    return [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy()) for m in linears]
-
-
-@functools.lru_cache(maxsize=8)
-def _episode_function(name: str, backend: str, episode_length: int, spec: PolicySpec) -> tuple[Any, Any]:
-    """The env and a jitted ``(layers, obs_mean, obs_var, reset_key) -> (first pipeline state, link transforms
-    (T, ...), rewards (T,), dones (T,))`` for one deterministic episode. The policy is an argument and both are
-    kept per process, so one compile serves every policy of this shape."""
-    import jax
-    import jax.numpy as jnp
-
-    from lightning_pdiff.evaluation.evaluator import env_for_policies, mlp_mean_action
-
-    env = env_for_policies(name, backend, spec)  # the env never truncates: the scan below sets the length
-
-    def episode(layers: Any, mean: Any, var: Any, key: Any) -> Any:
-        inv_std = 1.0 / jnp.sqrt(var + OBS_NORM_EPS)
-
-        def step(state: Any, _: Any) -> Any:
-            nxt, _contacts = env.step(state, mlp_mean_action(layers, spec.activation, (state.obs - mean) * inv_std))
-            # The viewer reads only the link transforms `x`; keeping whole debug pipeline states (contacts
-            # included) for every step would cost far more memory.
-            return nxt, (nxt.pipeline_state.x, nxt.reward, nxt.done)
-
-        first = env.reset(key)
-        _, (xs, rewards, dones) = jax.lax.scan(step, first, None, length=episode_length)
-        return first.pipeline_state, xs, rewards, dones
-
-    return env, jax.jit(episode)
-
-
-def _episode_length_and_return(rewards: np.ndarray, dones: np.ndarray) -> tuple[int, float]:
-    """Length and return up to and including the first ``done``, as the evaluator counts them."""
-    done = np.asarray(dones) != 0
-    length = int(np.argmax(done)) + 1 if done.any() else len(done)
-    return length, float(np.asarray(rewards, dtype=np.float64)[:length].sum())
-
-
 def render_episode_html(
     policy: DeployedPolicy,
     path: str | os.PathLike,
@@ -403,11 +363,12 @@ def render_episode_html(
     seed: int = 0,
     overwrite: bool = False,
 ) -> RenderedEpisode:
-    """Roll one deterministic episode of ``policy`` in Brax and write Brax's HTML replay of it.
+    """Roll one deterministic episode of ``policy`` in Brax and write an offline HTML replay of it.
 
-    The episode starts from the same state as the first episode the evaluator rolls for ``seed`` and stops
-    being drawn at its first ``done``. Compiles one JAX function (slow on CPU; the persistent compilation cache
-    makes repeats fast).
+    The episode is the evaluator's first episode for ``seed`` (the ``recorded`` rollout of
+    :mod:`lightning_pdiff.evaluation.rollout`, one policy, one episode), drawn until its first ``done`` by
+    :mod:`lightning_pdiff.replay` into an animated image inside the page: the page loads nothing from anywhere
+    else. Compiles one JAX function (slow on CPU; the persistent compilation cache makes repeats fast).
 
     Args:
         policy: A loaded policy.
@@ -425,27 +386,23 @@ def render_episode_html(
         FileExistsError: ``path`` exists and ``overwrite`` is false.
         ValueError: no env known, or the policy does not fit the env.
     """
-    import jax
-
-    from lightning_pdiff.envs import quiet_mjx_import
-    from lightning_pdiff.evaluation.evaluator import reset_keys, setup_compilation_cache
-
-    quiet_mjx_import()
-    from brax.io import html
+    from lightning_pdiff.evaluation.evaluator import Evaluator
+    from lightning_pdiff.replay import render_replays, replay_page
 
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: already exists (pass overwrite=True to replace it)")
     settings = _env_settings(policy, env, backend, episode_length)
-    setup_compilation_cache()
-    locomotion, run = _episode_function(
-        settings["name"], settings["backend"], settings["episode_length"], policy.spec
-    )
-    key = reset_keys(seed, 1)[0][0]
-    mean, var = (t.detach().cpu().numpy() for t in (policy.obs_mean, policy.obs_var))
-    first, xs, rewards, dones = jax.device_get(run(_jax_layers(policy), mean, var, key))
-    length, episode_return = _episode_length_and_return(rewards, dones)
-    frames = [first] + [first.replace(x=jax.tree.map(lambda a, t=t: a[t], xs)) for t in range(length)]
-    page = html.render(locomotion.brax_env.sys, frames, height="100vh", colab=False)
+    evaluator = Evaluator(settings["name"], policy.spec, num_policies=1, num_episodes=1,
+                          episode_length=settings["episode_length"], backend=settings["backend"], chunk_size=1,
+                          record=True)
+    with torch.no_grad():
+        result = evaluator.evaluate(policy.flat_params()[None], policy.obs_mean[None], policy.obs_var[None],
+                                    seed=seed)
+    replay = render_replays(evaluator.env, result)[0]
+    condition = policy.metadata.get("condition") or {}
+    asked = condition.get("measures") or condition.get("text")
+    title = f"{settings['name']}: one episode (seed {seed})" + (f", asked for {asked}" if asked else "")
+    page = replay_page(title, [("policy", replay)])
     files.write_atomic(path, page.encode("utf-8"))
-    return RenderedEpisode(path, episode_return, length, settings)
+    return RenderedEpisode(path, replay.episode_return, replay.length, settings, replay.measures)

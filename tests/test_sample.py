@@ -7,7 +7,6 @@ import json
 import re
 import subprocess
 import sys
-import zlib
 from pathlib import Path
 
 import pytest
@@ -136,20 +135,25 @@ def test_load_policy_needs_neither_lightning_nor_jax(measure_policy, tmp_path):
 
 
 @pytest.mark.slow
-def test_render_writes_a_brax_replay_of_one_episode(tiny_models, tmp_path, capsys):
+def test_render_writes_an_offline_replay_of_one_episode(tiny_models, tmp_path, capsys):
+    """The page plays without a network: no script or stylesheet from elsewhere, the episode an animated image."""
+    import io
+
+    from PIL import Image
+
     out, page = tmp_path / "policy.safetensors", tmp_path / "episode.html"
-    code = sample(tiny_models, out, "--measures", *MEASURES, "--episode-length", "30", "--render", str(page))
+    code = sample(tiny_models, out, "--measures", *MEASURES, "--episode-length", "50", "--render", str(page))
     assert code == 0
     printed = capsys.readouterr().out
-    length = int(re.search(r"length (\d+) of 30 steps", printed).group(1))
-    assert "return" in printed and 1 <= length <= 30
+    length = int(re.search(r"length (\d+) of 50 steps", printed).group(1))
+    assert "return" in printed and 1 <= length <= 50
     html = page.read_text()
-    assert 'id="brax-viewer"' in html
-    payload = re.search(r'var system = "([A-Za-z0-9+/=]+)"', html).group(1)
-    system = json.loads(zlib.decompress(base64.b64decode(payload)))
-    # The start state, then one frame per step of the episode.
-    assert len(system["states"]["x"]) == length + 1
-    assert load_policy(out).metadata["env"]["episode_length"] == 30
+    assert "http://" not in html and "https://" not in html and "<script src" not in html
+    facts = json.loads(re.search(r'<script type="application/json" id="replays">(.*?)</script>', html, re.S).group(1))
+    assert facts[0]["length"] == length
+    image = Image.open(io.BytesIO(base64.b64decode(re.search(r'src="data:image/webp;base64,([^"]+)"', html).group(1))))
+    assert image.format == "WEBP" and image.n_frames >= 2
+    assert load_policy(out).metadata["env"]["episode_length"] == 50
 
 
 @pytest.mark.parametrize("which", ["missing", "garbage", "vae"])

@@ -1,7 +1,8 @@
 """Batched, jitted Brax rollouts of flat-parameter MLP policies with feet-contact measures.
 
-One function ``jit(vmap(policies)(vmap(episodes)(lax.scan(steps))))`` is compiled once per
-``(env, backend, chunk, episodes, episode length, policy spec, deterministic)`` and kept in a module-level cache,
+One function ``jit(vmap(policies)(vmap(episodes)(lax.scan(steps))))`` (the ``scored`` variant of the rollout core,
+:mod:`lightning_pdiff.evaluation.rollout`, or its ``recorded`` variant with ``record=True``) is compiled once per
+``(env, backend, chunk, episodes, episode length, policy spec, deterministic)`` and kept in that module's one cache,
 so constructing several :class:`Evaluator` objects with the same settings, or calling one many times, never
 retraces. Batches larger than the compiled chunk are split; a short last chunk is padded to the chunk size.
 
@@ -29,7 +30,6 @@ import concurrent.futures  # noqa: E402
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import threading  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -39,13 +39,21 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from lightning_pdiff import sigint  # noqa: E402
-from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec  # noqa: E402
-from lightning_pdiff.envs.locomotion import LocomotionEnv, make_env  # noqa: E402
+from lightning_pdiff.archive.spec import PolicySpec  # noqa: E402
 from lightning_pdiff.evaluation.compile_cache import CACHE_ENV_VAR as CACHE_ENV_VAR  # noqa: E402
 from lightning_pdiff.evaluation.compile_cache import cache_problem, chosen_cache_dir  # noqa: E402
 from lightning_pdiff.evaluation.compile_cache import default_cache_dir as default_cache_dir  # noqa: E402
+from lightning_pdiff.evaluation.rollout import RolloutKey, compiled_rollout  # noqa: E402
+from lightning_pdiff.evaluation.rollout import clear_compiled_rollouts as clear_compiled_rollouts  # noqa: E402
+from lightning_pdiff.evaluation.rollout import env_for_policies as env_for_policies  # noqa: E402
+from lightning_pdiff.evaluation.rollout import mlp_layers as mlp_layers  # noqa: E402
+from lightning_pdiff.evaluation.rollout import mlp_mean_action as mlp_mean_action  # noqa: E402
+from lightning_pdiff.evaluation.rollout import reset_keys as reset_keys  # noqa: E402
+from lightning_pdiff.evaluation.rollout import shared_env as shared_env  # noqa: E402
+from lightning_pdiff.evaluation.rollout import torso_pitch as torso_pitch  # noqa: E402
 
-# CACHE_ENV_VAR and default_cache_dir (imported above) are re-exported: callers name them from this module.
+# CACHE_ENV_VAR, default_cache_dir and the rollout core's helpers (imported above with `as`) are re-exported:
+# callers name them from this module.
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +69,6 @@ EARLY_STOP_BLOCK = 50
 
 _cache_lock = threading.Lock()
 _cache_configured = False
-_ENVS: dict[tuple[str, str, bool], LocomotionEnv] = {}
-_COMPILED: dict[tuple[_RolloutKey, int], Callable[..., Any]] = {}
 
 
 def setup_compilation_cache() -> Path | None:
@@ -97,25 +103,6 @@ def setup_compilation_cache() -> Path | None:
         return path
 
 
-def clear_compiled_rollouts() -> None:
-    """Forget compiled rollouts (the persistent cache on disk is kept). For benchmarks and tests."""
-    _COMPILED.clear()
-
-
-@dataclasses.dataclass(frozen=True)
-class _RolloutKey:
-    env: str
-    backend: str
-    chunk: int
-    num_episodes: int
-    episode_length: int
-    spec: PolicySpec
-    deterministic: bool
-    allow_contactless: bool
-    stop_block: int | None = None
-    posture: bool = False
-
-
 @dataclasses.dataclass
 class EvalResult:
     """Rollout results for ``B`` policies, ``E`` episodes each (numpy arrays).
@@ -136,6 +123,8 @@ class EvalResult:
         torso_height: ``(B, E)`` mean height of the torso (link 0) over the alive steps, m (``posture=True``
             evaluators only, else ``None``).
         torso_pitch: ``(B, E)`` its mean pitch, radians, positive nose down (``posture=True`` only).
+        qpos: ``(B, E, T + 1, nq)`` float32 joint positions of the reset state and after every step, for replays
+            (``record=True`` evaluators only, else ``None``); an episode's replay is its first ``length + 1``.
     """
 
     objectives: np.ndarray
@@ -151,6 +140,7 @@ class EvalResult:
     dt: float
     torso_height: np.ndarray | None = None
     torso_pitch: np.ndarray | None = None
+    qpos: np.ndarray | None = None
 
     @property
     def forward_speed(self) -> np.ndarray:
@@ -162,190 +152,6 @@ class EvalResult:
 
     def __len__(self) -> int:
         return len(self.objectives)
-
-
-def shared_env(name: str, backend: str, allow_contactless: bool = False) -> LocomotionEnv:
-    """The process's one :class:`LocomotionEnv` per (name, backend) (rollouts compiled for it are cached)."""
-    key = (name, backend, allow_contactless)
-    if key not in _ENVS:
-        _ENVS[key] = make_env(name, backend, allow_contactless=allow_contactless)
-    return _ENVS[key]
-
-
-def env_for_policies(name: str, backend: str, spec: PolicySpec, allow_contactless: bool = False) -> LocomotionEnv:
-    """:func:`shared_env`, checked to fit ``spec``'s observation and action sizes.
-
-    Raises:
-        ValueError: the policies do not fit the env.
-    """
-    env = shared_env(name, backend, allow_contactless)
-    if (spec.obs_dim, spec.action_dim) != (env.obs_dim, env.action_dim):
-        raise ValueError(
-            f"{spec.describe()} does not fit {name} ({backend}): the env has obs={env.obs_dim}, act={env.action_dim}"
-        )
-    return env
-
-
-def reset_keys(seed: int | jax.Array, num_episodes: int) -> tuple[jax.Array, jax.Array]:
-    """The per-episode PRNG keys the evaluator derives from one seed.
-
-    Args:
-        seed: A seed in ``[0, 2**32)``.
-        num_episodes: ``E``.
-
-    Returns:
-        ``(reset_keys, noise_keys)``, each ``(E, 2)``: episode ``i`` starts from ``env.reset(reset_keys[i])`` and,
-        in stochastic mode, draws step ``t``'s action noise from ``fold_in(noise_keys[i], t)``.
-    """
-    episode_keys = jax.random.split(jax.random.PRNGKey(jnp.asarray(seed, jnp.uint32)), num_episodes)
-    both = jax.vmap(jax.random.split)(episode_keys)
-    return both[:, 0], both[:, 1]
-
-
-def mlp_layers(spec: PolicySpec, flat: jax.Array) -> tuple[jax.Array | None, list[tuple[jax.Array, jax.Array]]]:
-    """Split one flat vector into ``actor_logstd`` and ``(W^T [in, out], b)`` per layer (static slices)."""
-    logstd = None
-    layers: list[tuple[jax.Array, jax.Array]] = []
-    named = {t.name: t for t in spec.tensors}
-    if spec.has_logstd:
-        t = named["actor_logstd"]
-        logstd = flat[t.start : t.stop]
-    for i in range(spec.num_layers):
-        w = named[f"actor_mean.{2 * i}.weight"]
-        b = named[f"actor_mean.{2 * i}.bias"]
-        # Transposed once per rollout, outside the step loop, so each step is a plain obs @ W^T.
-        layers.append((flat[w.start : w.stop].reshape(w.shape).T, flat[b.start : b.stop]))
-    return logstd, layers
-
-
-def mlp_mean_action(layers: list[tuple[jax.Array, jax.Array]], activation: str, h: jax.Array) -> jax.Array:
-    """The actor's mean action for a normalised observation ``h``: ``layers`` from :func:`mlp_layers` (or any
-    ``(W^T, b)`` pairs), ``activation`` between them (``"tanh"`` or ``"relu"``), none after the last."""
-    act_fn = jnp.tanh if activation == "tanh" else jax.nn.relu
-    for i, (wt, b) in enumerate(layers):
-        h = h @ wt + b
-        if i < len(layers) - 1:
-            h = act_fn(h)
-    return h
-
-
-def _run_until_done(step: Callable[..., Any], init: dict[str, Any], episode_length: int,
-                    block: int) -> dict[str, Any]:
-    """``lax.scan(step, init, arange(episode_length))``, but in blocks of ``block`` steps that stop once the
-    episode is done.
-
-    Under ``vmap`` the loop runs while *any* episode of the batch is alive: a compiled call costs as many steps as
-    its longest-lived episode, not ``episode_length``. Steps after ``done`` add exactly zero in ``step`` (the
-    ``alive`` mask), so stopping early changes no result. Steps past ``episode_length`` in the last block are
-    masked the same way, by clearing ``alive`` for them.
-    """
-    n_blocks = -(-episode_length // block)
-
-    def masked_step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
-        c = dict(c, alive=c["alive"] & (t < episode_length))
-        return step(c, t)
-
-    def body(carry: tuple[jax.Array, dict[str, Any]]) -> tuple[jax.Array, dict[str, Any]]:
-        i, c = carry
-        ts = i * block + jnp.arange(block, dtype=jnp.uint32)
-        c, _ = jax.lax.scan(masked_step if n_blocks * block != episode_length else step, c, ts)
-        return i + 1, c
-
-    def cond(carry: tuple[jax.Array, dict[str, Any]]) -> jax.Array:
-        i, c = carry
-        return (i < n_blocks) & c["alive"]
-
-    _, final = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.uint32), init))
-    return final
-
-
-def torso_pitch(quat: jax.Array) -> jax.Array:
-    """Pitch (rotation about the y axis, radians, positive nose down) of a ``(w, x, y, z)`` unit quaternion."""
-    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
-    return jnp.arcsin(jnp.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-
-
-def _build_rollout(env: LocomotionEnv, spec: PolicySpec, num_episodes: int, episode_length: int,
-                   deterministic: bool, stop_block: int | None = None, posture: bool = False) -> Callable[..., Any]:
-    """The un-jitted batched rollout ``(params (B,P), mean (B,o), var (B,o), seeds (B,) uint32) -> dict``.
-
-    ``stop_block``: step in blocks of that many steps and stop once every episode of the batch is done
-    (:func:`_run_until_done`); ``None`` scans all ``episode_length`` steps. ``posture``: also sum the torso's
-    height and pitch over the alive steps (a separate program: the default one is left exactly as it was).
-    """
-    k = env.measure_dim
-
-    def one_policy(flat: jax.Array, mean: jax.Array, var: jax.Array, seed: jax.Array) -> dict[str, jax.Array]:
-        logstd, layers = mlp_layers(spec, flat)
-        inv_std = 1.0 / jnp.sqrt(var + OBS_NORM_EPS)
-        std = None if logstd is None or deterministic else jnp.exp(logstd)
-        episode_reset_keys, episode_noise_keys = reset_keys(seed, num_episodes)
-
-        def policy(obs: jax.Array, noise_key: jax.Array, t: jax.Array) -> jax.Array:
-            h = mlp_mean_action(layers, spec.activation, (obs - mean) * inv_std)
-            if std is not None:
-                h = h + std * jax.random.normal(jax.random.fold_in(noise_key, t), h.shape)
-            return h
-
-        def one_episode(reset_key: jax.Array, noise_key: jax.Array) -> dict[str, jax.Array]:
-            state = env.reset(reset_key)
-            obs_dim = state.obs.shape[-1]
-            init = dict(
-                state=state,
-                alive=jnp.array(True),
-                ret=jnp.zeros(()),
-                contacts=jnp.zeros((k,)),
-                length=jnp.zeros((), jnp.int32),
-                obs_sum=jnp.zeros((obs_dim,)),
-                obs_sumsq=jnp.zeros((obs_dim,)),
-                bad=jnp.array(False),
-                x_start=state.pipeline_state.x.pos[0, 0],
-                x_end=state.pipeline_state.x.pos[0, 0],
-            )
-
-            def step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
-                obs = c["state"].obs
-                action = policy(obs, noise_key, t)
-                nxt, contact = env.step(c["state"], action)
-                alive = c["alive"]
-                finite = jnp.all(jnp.isfinite(action)) & jnp.isfinite(nxt.reward) & jnp.all(jnp.isfinite(obs))
-                # `where`, not multiplication by a mask: steps after done (or NaN garbage) must add exactly 0.
-                return dict(
-                    state=nxt,
-                    alive=alive & (nxt.done == 0),
-                    ret=c["ret"] + jnp.where(alive, nxt.reward, 0.0),
-                    contacts=c["contacts"] + jnp.where(alive, contact.astype(jnp.float32), 0.0),
-                    length=c["length"] + alive.astype(jnp.int32),
-                    obs_sum=c["obs_sum"] + jnp.where(alive, obs, 0.0),
-                    obs_sumsq=c["obs_sumsq"] + jnp.where(alive, obs * obs, 0.0),
-                    bad=c["bad"] | (alive & ~finite),
-                    x_start=c["x_start"],
-                    x_end=jnp.where(alive, nxt.pipeline_state.x.pos[0, 0], c["x_end"]),
-                ), None
-
-            run_step = step
-            if posture:
-                init.update(height_sum=jnp.zeros(()), pitch_sum=jnp.zeros(()))
-
-                def run_step(c: dict[str, Any], t: jax.Array) -> tuple[dict[str, Any], None]:
-                    new, _ = step(c, t)
-                    x = new["state"].pipeline_state.x
-                    new["height_sum"] = c["height_sum"] + jnp.where(c["alive"], x.pos[0, 2], 0.0)
-                    new["pitch_sum"] = c["pitch_sum"] + jnp.where(c["alive"], torso_pitch(x.rot[0]), 0.0)
-                    return new, None
-
-            if stop_block is None:
-                final, _ = jax.lax.scan(run_step, init, jnp.arange(episode_length, dtype=jnp.uint32))
-            else:
-                final = _run_until_done(run_step, init, episode_length, stop_block)
-            final.pop("state")
-            final.pop("alive")
-            final["forward_distance"] = final.pop("x_end") - final.pop("x_start")
-            return final
-
-        return jax.vmap(one_episode)(episode_reset_keys, episode_noise_keys)
-
-    return jax.vmap(one_policy)
 
 
 def use_host_devices(n: int) -> list[Any]:
@@ -370,29 +176,6 @@ def use_host_devices(n: int) -> list[Any]:
             f"process and set the count before the first rollout (use_host_devices({n}), or "
             f"XLA_FLAGS=--xla_force_host_platform_device_count={n})")
     return devices[:n]
-
-
-def _compiled_rollout(key: _RolloutKey, device: int = 0) -> Callable[..., Any]:
-    """The AOT-compiled rollout for ``key`` on ``jax.devices()[device]`` (compiled on first request, then reused).
-    Device 0's program is compiled without a placement, as it always was (the same persistent-cache entry)."""
-    fn = _COMPILED.get((key, device))
-    if fn is None:
-        setup_compilation_cache()
-        env = shared_env(key.env, key.backend, key.allow_contactless)
-        rollout = _build_rollout(env, key.spec, key.num_episodes, key.episode_length, key.deterministic,
-                                 key.stop_block, key.posture)
-        b, o = key.chunk, key.spec.obs_dim
-        placed = {} if device == 0 else {"sharding": jax.sharding.SingleDeviceSharding(jax.devices()[device])}
-        shapes = (
-            jax.ShapeDtypeStruct((b, key.spec.num_params), jnp.float32, **placed),
-            jax.ShapeDtypeStruct((b, o), jnp.float32, **placed),
-            jax.ShapeDtypeStruct((b, o), jnp.float32, **placed),
-            jax.ShapeDtypeStruct((b,), jnp.uint32, **placed),
-        )
-        # Compiled ahead of time: a call with another shape fails loudly instead of silently retracing.
-        fn = jax.jit(rollout).lower(*shapes).compile()
-        _COMPILED[(key, device)] = fn
-    return fn
 
 
 def to_jax(x: ArrayLike, name: str, shape: tuple[int, ...]) -> jax.Array:
@@ -465,6 +248,9 @@ class Evaluator:
             :attr:`EvalResult.torso_pitch`), e.g. for behaviour labels.
         devices: JAX devices to spread the chunks over (:func:`use_host_devices`; the module docstring says what
             it changes). Without ``chunk_size``, the chunk is chosen for ``ceil(num_policies / devices)``.
+        record: Also keep every step's joint positions (:attr:`EvalResult.qpos`; the ``recorded`` variant of
+            :mod:`lightning_pdiff.evaluation.rollout`, which scans every step: ``early_stop`` and ``posture``
+            do not apply).
 
     Raises:
         ValueError: when the env's observation/action sizes differ from ``spec``, or the backend is refused.
@@ -486,6 +272,7 @@ class Evaluator:
         early_stop: bool = True,
         posture: bool = False,
         devices: int = 1,
+        record: bool = False,
     ) -> None:
         if num_policies <= 0 or num_episodes <= 0 or episode_length <= 0:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
@@ -506,9 +293,13 @@ class Evaluator:
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
         self.chunk_size = int(chunk_size)
-        self._key = _RolloutKey(env, backend, self.chunk_size, self.num_episodes, self.episode_length, spec,
-                                self.deterministic, allow_contactless,
-                                EARLY_STOP_BLOCK if early_stop else None, bool(posture))
+        if record and posture:
+            raise ValueError("a recorded rollout does not sum the posture: pass record or posture, not both")
+        self._key = RolloutKey("recorded" if record else "scored", env, backend, self.chunk_size, spec,
+                               self.num_episodes, self.episode_length, deterministic=self.deterministic,
+                               allow_contactless=allow_contactless,
+                               stop_block=EARLY_STOP_BLOCK if early_stop and not record else None,
+                               posture=bool(posture))
 
     @property
     def measure_dim(self) -> int:
@@ -517,7 +308,7 @@ class Evaluator:
     def compile(self) -> None:
         """Compile now (otherwise the first :meth:`evaluate` does)."""
         for d in range(self.devices):
-            _compiled_rollout(self._key, d)
+            compiled_rollout(self._key, d)
 
     def evaluate(
         self,
@@ -547,7 +338,7 @@ class Evaluator:
         mean = jnp.zeros((b, o)) if obs_mean is None else to_jax(obs_mean, "obs_mean", (b, o))
         var = jnp.ones((b, o)) if obs_var is None else to_jax(obs_var, "obs_var", (b, o))
         seeds = jnp.asarray(policy_seeds(seed, b))
-        fns = [_compiled_rollout(self._key, d) for d in range(self.devices)]
+        fns = [compiled_rollout(self._key, d) for d in range(self.devices)]
         devices = jax.devices()[: self.devices]
 
         c = self.chunk_size
@@ -612,6 +403,7 @@ class Evaluator:
             nonfinite=nonfinite,
             forward_distance=np.where(bad_ep, np.nan, h["forward_distance"]).astype(np.float64),
             dt=self.env.dt,
+            qpos=h.get("qpos"),
             **self._posture(h, lengths, bad_ep),
         )
 
