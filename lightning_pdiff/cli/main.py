@@ -67,7 +67,7 @@ def describe(e: BaseException) -> str:
 
 def build_tool_parser() -> argparse.ArgumentParser:
     from lightning_pdiff import __version__
-    from lightning_pdiff.cli import archive, distill, doctor, evaluate, quickstart, sample
+    from lightning_pdiff.cli import archive, distill, doctor, evaluate, explore, quickstart, sample
     from lightning_pdiff.platform import package_versions
 
     parser = ToolArgumentParser(
@@ -85,6 +85,7 @@ def build_tool_parser() -> argparse.ArgumentParser:
     sample.register(sub)
     quickstart.register(sub)
     distill.register(sub)
+    explore.register(sub)
     return parser
 
 

@@ -1,0 +1,43 @@
+"""The explorer page in a real browser, without a network: Debian's headless Chromium, driven through its DevTools
+protocol (lightning_pdiff.testing.browser). Skipped, with the install line, where Chromium is missing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from lightning_pdiff.testing.browser import INSTALL, Browser, chromium_path, distinct_colours, explorer_walkthrough
+
+pytestmark = pytest.mark.skipif(chromium_path() is None, reason=f"chromium is not installed: {INSTALL}")
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory) -> Path:
+    """An explorer page of a small walker2d archive (the replay tests' rollout shape: 1 policy, 1 episode, 50 steps)."""
+    from lightning_pdiff.archive import PolicySpec, save_archive
+    from lightning_pdiff.cli.main import main
+    from lightning_pdiff.testing.fixtures import make_archive
+
+    d = tmp_path_factory.mktemp("browser")
+    archive = make_archive(30, PolicySpec(17, 6, (16, 16)), grid_dims=(10, 10), seed=2, episode_length=50)
+    path = save_archive(archive, d / "walker2d_small.safetensors")
+    assert main(["explore", "--archive", str(path), "--out", str(d / "page"), "--chunk-size", "1",
+                 "--cells", "6"]) == 0
+    return d / "page" / "index.html"
+
+
+@pytest.mark.slow
+def test_the_heatmap_draws_and_a_click_plays_a_replay_offline(page, tmp_path):
+    with Browser() as browser:
+        seen = explorer_walkthrough(browser, page)
+        errors, requests = list(browser.errors), list(browser.requests)
+    assert seen["heatmap_colours"] > 10, "the heatmap's cells are drawn in their colours"
+    assert seen["images"] == 1, "the elite's replay is shown (no model: no second one)"
+    first, second = seen["first"], seen["second"]
+    assert distinct_colours(first) > 10 and distinct_colours(second) > 10, "neither screenshot is blank"
+    assert first != second, "the replay moves"
+    assert errors == [], errors
+    assert requests and all(url.startswith(("file:", "data:")) for url in requests), requests
+    for name in ("page", "first", "second"):
+        (tmp_path / f"{name}.png").write_bytes(seen[name])
