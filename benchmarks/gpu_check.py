@@ -175,7 +175,7 @@ def part_tests(res: PartResult, ns: argparse.Namespace) -> None:
     if not files:
         res["summary"] = "no test file uses the gpu marker"
         return
-    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "gpu", "-p", "no:cacheprovider", "-rs", *files]
+    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "gpu", "-n", "0", "-p", "no:cacheprovider", "-rs", *files]
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=max(ns.limit_s - 5, 10))
     res["wall_s"] = time.perf_counter() - t

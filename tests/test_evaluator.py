@@ -247,6 +247,7 @@ def test_cache_and_gpu_memory_settings(tmp_path: os.PathLike[str]) -> None:
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=120)
 
 
+@pytest.mark.long
 def test_early_stop_gives_the_full_length_results(spec: PolicySpec, policies: tuple) -> None:
     """Stopping once every episode is done (the default) changes no number: the same policies scanned for all
     ``T`` steps give the same returns, lengths, measures and observation sums. ``T = 75`` is not a multiple of
@@ -282,6 +283,7 @@ assert len(set(a.objectives.tolist())) == 5  # five different policies, none los
 """
 
 
+@pytest.mark.long
 def test_two_host_devices_give_the_single_device_results_at_their_chunk_size() -> None:
     """In a fresh process with two CPU devices: a batch spread over both is, bit for bit, one device's result
     at the same chunk size."""

@@ -183,6 +183,7 @@ def test_the_progress_bar_names_the_algorithm(tmp_path, monkeypatch, capsys, alg
     assert f"{name}: 100%" in err and ("MAP-Elites" in err) == (algorithm == "iso_line")
 
 
+@pytest.mark.long
 def test_two_devices_from_the_command_line_and_no_resume_with_one(tmp_path):
     """``pdiff archive generate --devices 2`` in a fresh process spreads each batch over two CPU devices and
     records it; the run cannot be resumed with one device (its numbers would differ), and says so in one line."""

@@ -106,6 +106,7 @@ def test_gpu_check_installs_carried_wheels_and_reports_the_platform(tmp_path):
     assert report["failed"] == {}
 
 
+@pytest.mark.long
 @pytest.mark.slow
 @pytest.mark.skipif(CUDA, reason="checks the CPU behaviour of the script")
 def test_gpu_check_on_cpu_skips_the_gpu_parts_and_writes_its_json(tmp_path):
