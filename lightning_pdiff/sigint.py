@@ -5,7 +5,9 @@ Python's own SIGINT handler raises ``KeyboardInterrupt`` wherever the main threa
 ("Exception ignored in ...") and goes on: the Ctrl-C is gone, and a long run such as ``pdiff archive generate``
 carries on as if nothing had been pressed. :func:`installed` puts in a handler that raises the same
 ``KeyboardInterrupt`` and also remembers the press; long loops call :func:`check` between their steps, which raises
-it again when the first one was swallowed.
+it again when the first one was swallowed. The same goes for a press that lands in an object's ``__del__`` (numba's
+and llvmlite's finalisers, say): Python would print it as "Exception ignored in: ..." with a traceback, which
+:func:`installed` keeps off the terminal, since the press is remembered and raised again.
 
 SIGTERM (Slurm's preemption, ``docker stop``, ``timeout``) would end the process on the spot, keeping nothing.
 Inside :func:`installed` it raises :class:`Terminated`, a ``KeyboardInterrupt``, so everything that saves its work
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from types import FrameType
@@ -64,6 +67,18 @@ def check() -> None:
         raise KeyboardInterrupt
 
 
+def _quiet_unraisable(previous):
+    """An ``sys.unraisablehook`` that drops a remembered Ctrl-C or SIGTERM (:func:`check` raises it again) and
+    passes anything else on to ``previous``."""
+
+    def hook(unraisable) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and (_pending.is_set() or _pending_term.is_set()):
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def _clear() -> None:
     _pending.clear()
     _pending_term.clear()
@@ -88,9 +103,12 @@ def installed() -> Iterator[None]:
         signal.signal(signal.SIGINT, _on_sigint)
     if sigterm:
         signal.signal(signal.SIGTERM, _on_sigterm)
+    unraisable = sys.unraisablehook
+    sys.unraisablehook = _quiet_unraisable(unraisable)
     try:
         yield
     finally:
+        sys.unraisablehook = unraisable
         # Lightning may have replaced ours (it ignores SIGINT while it stops a fit): put the defaults back either way.
         if sigint:
             signal.signal(signal.SIGINT, signal.default_int_handler)

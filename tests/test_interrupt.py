@@ -95,24 +95,38 @@ def test_a_command_stopped_by_ctrl_c_exits_130_with_one_line(capsys):
         run_command(ctrl_c, debug=True)
 
 
-def test_a_ctrl_c_swallowed_by_a_gc_callback_still_stops_the_next_step(monkeypatch, capsys):
-    """Python drops an exception raised inside a garbage-collector callback (JAX registers one): a Ctrl-C that
-    lands there must still stop a long loop at its next step, as ``pdiff archive generate`` once ran on without it."""
+@pytest.mark.parametrize("where", ["gc callback", "finaliser"])
+def test_a_ctrl_c_swallowed_by_python_still_stops_the_next_step_and_prints_nothing_else(monkeypatch, capsys, where):
+    """Python drops an exception raised inside a garbage-collector callback (JAX registers one) or an object's
+    ``__del__`` (numba's and llvmlite's finalisers), printing "Exception ignored in: ..." and a traceback: a Ctrl-C
+    that lands there must still stop a long loop at its next step, as ``pdiff archive generate`` once ran on without
+    it, and the user sees only pdiff's one line."""
     import gc
 
     from lightning_pdiff import sigint
 
-    dropped = []
-    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+    # Python's own hook, which prints "Exception ignored in: ..." on stderr (pytest puts in one of its own).
+    monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
     steps = []
 
-    def command():
-        def press_ctrl_c_here(phase, info):
-            gc.callbacks.remove(press_ctrl_c_here)
-            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)  # the handler, run where a real SIGINT may run it
+    def press_ctrl_c_here(*args):
+        signal.getsignal(signal.SIGINT)(signal.SIGINT, None)  # the handler, run where a real SIGINT may run it
 
-        gc.callbacks.append(press_ctrl_c_here)
-        gc.collect()
+    class Finaliser:
+        def __del__(self):
+            press_ctrl_c_here()
+
+    def command():
+        if where == "gc callback":
+            def once(phase, info):
+                gc.callbacks.remove(once)
+                press_ctrl_c_here()
+
+            gc.callbacks.append(once)
+            gc.collect()
+        else:
+            Finaliser()  # dropped at once: its __del__ runs here
+        steps.append("went on")  # Python went on after dropping the KeyboardInterrupt
         for step in range(3):
             sigint.check()
             steps.append(step)
@@ -124,8 +138,10 @@ def test_a_ctrl_c_swallowed_by_a_gc_callback_still_stops_the_next_step(monkeypat
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     finally:
         signal.signal(signal.SIGINT, before)
-    assert dropped == [KeyboardInterrupt] and steps == []
+    assert steps == ["went on"]
+    # interrupted_line: one line, no "Exception ignored" and no traceback.
     assert interrupted_line(capsys.readouterr().err).startswith("pdiff: interrupted: nothing was kept")
+    assert sys.unraisablehook is sys.__unraisablehook__  # Python's own hook is back after the command
     sigint.check()  # nothing pending once the command is over
 
 
