@@ -10,7 +10,7 @@ archive. The budgets are optimiser steps, so an archive of 600 elites and one of
 steps (an epoch of a 2,000-elite archive is more steps than one of a 600-elite archive). The rollout cadence and the
 checkpoint cadence, which follow ``rollout.every_n_epochs`` in every fit, are given in steps too and rounded to
 whole epochs of that archive. For the shipped 1,235-elite walker2d archive the plan is ``conf/walker2d_1000/``'s
-configs, epoch for epoch (``tests/test_distill.py`` holds them equal).
+configs, step for step (``tests/test_distill.py`` holds them equal).
 
 A recipe (YAML, or the dict below)::
 
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -115,7 +116,8 @@ class StagePlan:
         trains: What it trains, in words.
         steps: Optimiser steps (``trainer.max_steps``).
         steps_per_epoch: Optimiser steps of one epoch of this archive.
-        epochs: ``trainer.max_epochs``: the epochs that hold ``steps`` (the last one may stop part way).
+        epochs: The epochs that hold ``steps`` (the last one may stop part way); ``trainer.max_epochs`` is -1,
+            so that ``max_steps`` alone stops the fit.
         rollout_every_epochs: ``rollout.every_n_epochs``: the rollout and checkpoint cadence in this archive's epochs.
         root: ``trainer.default_root_dir``.
         config: The whole ``pdiff fit`` config.
@@ -154,7 +156,9 @@ def load_recipe(path: str | Path | None) -> dict[str, Any]:
     except yaml.YAMLError as e:
         raise RecipeError(f"{path}: not YAML ({str(e).splitlines()[0]}) (fix the file)") from e
     check_recipe(recipe, str(path))
-    return recipe
+    # YAML aliases (`trainer: *trainer`) load as one object in several places: each stage gets its own copy, so that
+    # changing one stage changes no other.
+    return json.loads(json.dumps(recipe))
 
 
 def _require(cond: bool, source: str, problem: str) -> None:
@@ -226,8 +230,8 @@ def _set(config: dict[str, Any], dotted: str, value: Any) -> None:
 def make_plan(recipe: Mapping[str, Any], archive_path: str | Path, num_elites: int, out: str | Path) -> list[StagePlan]:
     """The recipe's stages for an archive of ``num_elites`` elites, their run folders under ``out``.
 
-    Each stage trains ``steps`` optimiser steps whatever the archive's size (``trainer.max_steps``; ``max_epochs`` is
-    the epochs that hold them), with rollouts and checkpoints every ``rollout_every_steps`` steps rounded to whole
+    Each stage trains ``steps`` optimiser steps whatever the archive's size (``trainer.max_steps``, with no bound on
+    epochs), with rollouts and checkpoints every ``rollout_every_steps`` steps rounded to whole
     epochs (at least one, at most the stage's epochs).
     """
     check_recipe(recipe)
@@ -248,7 +252,10 @@ def make_plan(recipe: Mapping[str, Any], archive_path: str | Path, num_elites: i
         data_args["archive_path"] = str(archive_path)
         for key, before in (stage.get("inputs") or {}).items():
             _set(config, key, str(roots[before] / "checkpoints" / "last.ckpt"))
-        trainer.update({"max_steps": stage["steps"], "max_epochs": epochs,
+        # max_steps alone stops the fit: a fit resumed from a last.ckpt written at a validation's end (the rollout
+        # cadence) can count one epoch more than it trained (Lightning 2.6), and a bound on epochs would then end it
+        # one epoch short.
+        trainer.update({"max_steps": stage["steps"], "max_epochs": -1,
                         "default_root_dir": str(roots[stage["name"]])})
         config.setdefault("rollout", {})["every_n_epochs"] = every
         plans.append(StagePlan(i, stage["name"], stage.get("trains") or stage["name"], stage["steps"], per_epoch,

@@ -69,7 +69,7 @@ def test_the_shipped_tree_is_complete():
         "quickstart/vae.yaml", "quickstart/ldm.yaml",
         "walker2d_1000/vae.yaml", "walker2d_1000/vae_action.yaml", "walker2d_1000/vae_action100.yaml",  # 3 stages
         "walker2d_1000/ldm.yaml", "walker2d_1000/ldm_text.yaml",
-    } | {f"{e}_1000/{k}.yaml" for e in ("ant", "halfcheetah") for k in ("vae", "vae_action", "vae_action100", "ldm")} | {
+    } | {
         f"paper/{e}/{k}.yaml" for e in ENVS for k in ("vae", "ldm")  # the paper's settings and networks
     }
     assert [p.stem for p in PRESETS] == ["cpu", "ddp", "gpu"]
@@ -134,8 +134,10 @@ def test_config_parses_without_instantiating(config: Path, preset: Path | None, 
         assert vae.endswith("last.ckpt") and not Path(vae).exists()
 
 
-@pytest.mark.parametrize("recipe", ["walker2d_1000", "ant_1000", "halfcheetah_1000"])
-def test_the_1000_step_recipes_keep_the_paths_their_runs_use(recipe, tmp_path, monkeypatch):
+def test_the_1000_step_configs_keep_the_paths_their_runs_use(tmp_path, monkeypatch):
+    """conf/walker2d_1000/ is how the published 1000-step rows were trained (`pdiff distill` runs the same stages,
+    tests/test_distill.py holds them equal)."""
+    recipe = "walker2d_1000"
     monkeypatch.chdir(tmp_path)
     kinds = [p.stem for p in sorted((CONF / recipe).glob("*.yaml"))]
     assert {"vae", "vae_action", "vae_action100", "ldm"} <= set(kinds)
@@ -151,24 +153,6 @@ def test_the_1000_step_recipes_keep_the_paths_their_runs_use(recipe, tmp_path, m
             assert args["vae_checkpoint"] == f"runs/{recipe}/vae_action100/checkpoints/last.ckpt"
         if kind.startswith("vae"):
             assert cfg["checkpoint"]["monitor"] == "val/action_rel_error" and cfg["checkpoint"]["mode"] == "min"
-
-
-#: The 1000-step recipe on the other envs' archives (not shipped; docs/results.md, "Table 2"), by config folder.
-OTHER_1000 = {"ant_1000": "runs/archives/ant_cma_10x4_t1000.safetensors",
-              "halfcheetah_1000": "runs/archives/halfcheetah_cma_50x50_t1000.safetensors"}
-
-
-@pytest.mark.parametrize("kind", ["vae", "vae_action", "vae_action100", "ldm"])
-@pytest.mark.parametrize("recipe", sorted(OTHER_1000))
-def test_the_other_envs_use_the_walker2d_1000_recipe(recipe, kind, tmp_path, monkeypatch):
-    """Every setting of conf/ant_1000/ and conf/halfcheetah_1000/ is walker2d_1000's: only the archive and the run
-    folders differ."""
-    monkeypatch.chdir(tmp_path)
-    walker = printed("--config", str(CONF / "walker2d_1000" / f"{kind}.yaml"))
-    other = printed("--config", str(CONF / recipe / f"{kind}.yaml"))
-    assert other["data"]["init_args"]["archive_path"] == OTHER_1000[recipe]
-    text = yaml.safe_dump(other).replace(OTHER_1000[recipe], "data/walker2d_cma_50x50_t1000.safetensors")
-    assert yaml.safe_load(text.replace(f"runs/{recipe}/", "runs/walker2d_1000/")) == walker
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,8 @@
 # lowest val/action_rel_error, which ranks checkpoints as the whole archive's coverage does.
 # Why, and the figures: docs/training.md ("The 1000-step recipe") and docs/results.md ("The 1000-step archive").
 #   pdiff fit --config conf/walker2d_1000/vae.yaml
+# `pdiff distill ARCHIVE --out DIR` runs the four stages on any archive, their budgets in optimiser steps (these
+# epochs on this archive; tests/test_distill.py holds its plan equal to these configs).
 # Shared by every fit (lightning_pdiff/cli/lightning.py; `pdiff fit --config THIS --print_config` shows them): the rollout
 # callback, a checkpoint of the best epoch and one of the latest (also last.ckpt, for --ckpt_path last), both in
 # <trainer.default_root_dir>/checkpoints at the rollout cadence, TensorBoard logs in <trainer.default_root_dir>/version_N.

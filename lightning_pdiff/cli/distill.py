@@ -24,6 +24,7 @@ import json
 import math
 import shlex
 import shutil
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -132,11 +133,19 @@ def wipe(out: Path, state: dict[str, Any] | None) -> None:
 
 
 # ------------------------------------------------------------------------------------------ the command
-def resume_command(args: argparse.Namespace) -> str:
-    """The command that goes on: the same command, its options as given (without --overwrite)."""
+def resume_command(args: argparse.Namespace, read_only: bool = False) -> Any:
+    """The command that goes on: the same command, its options as given (without --overwrite); ``read_only``: the
+    list of the archive reading options given."""
     words = ["pdiff", "distill", str(args.archive), "--out", str(args.out)]
+    plain = argparse.ArgumentParser(add_help=False)
+    add_read_options(plain)
+    reading = {a.dest for a in plain._actions}
+    if read_only:
+        words = []
     for action in args.distill_parser._actions:
         if not action.option_strings or action.dest in ("help", "out", "overwrite", "print_plan"):
+            continue
+        if read_only and action.dest not in reading:
             continue
         value = getattr(args, action.dest, action.default)
         if value == action.default:
@@ -148,7 +157,7 @@ def resume_command(args: argparse.Namespace) -> str:
             words += [flag, *map(str, value)]
         else:
             words += [flag, str(value)]
-    return shlex.join(words)
+    return words if read_only else shlex.join(words)
 
 
 def _reads_plainly(args: argparse.Namespace) -> bool:
@@ -158,8 +167,11 @@ def _reads_plainly(args: argparse.Namespace) -> bool:
     return read_options(args) == read_options(plain.parse_args([]))
 
 
-def print_plan(plans: list[StagePlan], num_elites: int, archive: str) -> None:
-    """Each stage as a ``pdiff fit`` config, as YAML documents (``yaml.safe_load_all`` reads them)."""
+def print_plan(plans: list[StagePlan], num_elites: int, archive: str, convert: str | None = None) -> None:
+    """Each stage as a ``pdiff fit`` config, as YAML documents (``yaml.safe_load_all`` reads them); ``convert``: the
+    command that first writes the archive the stages train on."""
+    if convert:
+        print(f"# the stages train on {archive}; pdiff distill writes it first, as: {convert}")
     for plan in plans:
         file = f"{plan.index}_{plan.name.replace('/', '_')}.yaml"
         print(f"# stage {plan.index} of {len(plans)}: {plan.name}, {plan.trains}: {plan.steps:,} optimiser steps "
@@ -176,7 +188,12 @@ def _fit(plan: StagePlan, config_file: Path, ckpt: Path | None, progress_cb: Any
     args = ["fit", "--config", str(config_file)]
     if ckpt is not None:
         args += ["--ckpt_path", str(ckpt)]
-    return build_cli(args, exit_on_error=False, callbacks=[progress_cb])
+    # LightningCLI warns when it gets args and sys.argv holds more (this command's own words).
+    argv, sys.argv = sys.argv, sys.argv[:1]
+    try:
+        return build_cli(args, exit_on_error=False, callbacks=[progress_cb])
+    finally:
+        sys.argv = argv
 
 
 def _report(checkpoint: Path, out: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -223,7 +240,9 @@ def cmd_distill(args: argparse.Namespace) -> int:
     train_path = Path(args.archive) if native else out / CONVERTED
     plans = make_plan(recipe, train_path, len(archive), out)
     if args.print_plan:
-        print_plan(plans, len(archive), str(train_path))
+        convert = None if native else shlex.join(["pdiff", "archive", "convert", str(args.archive), str(train_path),
+                                                  *resume_command(args, read_only=True)])
+        print_plan(plans, len(archive), str(train_path), convert)
         return 0
 
     sha = archive.content_sha256()

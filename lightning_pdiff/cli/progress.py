@@ -53,13 +53,13 @@ class PlainProgress(Callback):
         self._last_epoch = trainer.current_epoch - 1
         self._last_step = trainer.global_step
         if trainer.is_global_zero:
-            self._print(f"fit started: epoch {trainer.current_epoch}, step {trainer.global_step}, "
-                        f"{trainer.max_epochs} epochs")
+            budget = f"{trainer.max_epochs} epochs" if _bounded(trainer.max_epochs) else f"{trainer.max_steps} steps"
+            self._print(f"fit started: epoch {trainer.current_epoch}, step {trainer.global_step}, {budget}")
 
     def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
         epoch = trainer.current_epoch
         now = time.monotonic()
-        last = trainer.max_epochs is not None and epoch + 1 >= trainer.max_epochs
+        last = _bounded(trainer.max_epochs) and epoch + 1 >= trainer.max_epochs
         due = (epoch - self._last_epoch >= self.every_n_epochs) and (now - self._last_time >= self.min_seconds)
         if not (due or last) or not trainer.is_global_zero:
             return
@@ -70,8 +70,10 @@ class PlainProgress(Callback):
     @staticmethod
     def line(trainer: Any, steps_per_s: float) -> str:
         """The progress line for ``trainer``'s current state."""
-        total = f"/{trainer.max_epochs}" if trainer.max_epochs is not None else ""
-        parts = [f"epoch {trainer.current_epoch + 1}{total}", f"step {trainer.global_step}",
+        total = f"/{trainer.max_epochs}" if _bounded(trainer.max_epochs) else ""
+        steps = "" if _bounded(trainer.max_epochs) or not _bounded(getattr(trainer, "max_steps", None)) \
+            else f"/{trainer.max_steps}"
+        parts = [f"epoch {trainer.current_epoch + 1}{total}", f"step {trainer.global_step}{steps}",
                  f"{steps_per_s:.1f} steps/s"]
         metrics = trainer.callback_metrics
         for key in sorted(metrics):
@@ -87,6 +89,11 @@ class PlainProgress(Callback):
 
     def _print(self, text: str) -> None:
         print(text, file=self.stream or sys.stdout, flush=True)
+
+
+def _bounded(limit: Any) -> bool:
+    """Whether a trainer limit (``max_epochs``, ``max_steps``) is set: Lightning's ``-1`` (and ``None``) mean none."""
+    return isinstance(limit, int) and limit > 0
 
 
 def wants_plain_progress(stream: Any = None) -> bool:

@@ -53,7 +53,9 @@ def _add_rollout_options(p: argparse.ArgumentParser) -> None:
     the archive's for the rollouts."""
     p.add_argument("--out", required=True, type=Path, help="output folder (report.json, cdf.png, heatmaps.png)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per policy (default 50, as the paper)")
-    p.add_argument("--chunk-size", type=int, help="policies per compiled rollout call (default: from memory)")
+    p.add_argument("--chunk-size", type=int,
+                   help="policies per compiled rollout call (default: 64 on a CPU, the fastest measured, within the "
+                   "memory budget; on a GPU what the memory budget allows)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="repeat with each seed (reset keys and sampling); report mean and std")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")

@@ -56,7 +56,8 @@ class RolloutSettings:
         num_episodes: Episodes per policy (paper: 50).
         episode_length: Steps per episode (None: the archive's).
         backend: Brax backend (None: the archive's).
-        chunk_size: Policies per compiled rollout call (None: chosen from a memory budget).
+        chunk_size: Policies per compiled rollout call (None: at most 64 on a CPU, within a memory budget; from the
+            memory budget alone on an accelerator).
         generate_batch: Elites passed to the source at once.
     """
 
@@ -116,14 +117,29 @@ class SeedResult:
     metrics: dict[str, float]
 
 
+#: Policies per compiled rollout call on a CPU when none is asked for (at most; the memory budget may allow fewer):
+#: ``benchmarks/chunk.py`` measured chunks of 64 faster than the memory budget's larger ones (docs/results.md,
+#: "Benchmarks"). On an accelerator the memory budget alone decides.
+CPU_CHUNK = 64
+
+
+def default_chunk(num_policies: int) -> int:
+    """The batch the evaluator is compiled for when no chunk size is asked for: at most :data:`CPU_CHUNK` on a
+    CPU, ``num_policies`` (then bounded by the memory budget) on an accelerator."""
+    import jax
+
+    return min(CPU_CHUNK, num_policies) if jax.default_backend() == "cpu" else num_policies
+
+
 def make_evaluator(archive: Archive, settings: RolloutSettings) -> Any:
-    """The Brax evaluator for ``archive``'s env, compiled lazily for ``settings``' shape."""
+    """The Brax evaluator for ``archive``'s env, compiled lazily for ``settings``' shape (without a chunk size:
+    :func:`default_chunk`'s, within the memory budget)."""
     from lightning_pdiff.evaluation.evaluator import Evaluator
 
     return Evaluator(
         archive.env.name,
         archive.spec,
-        num_policies=settings.chunk_size or len(archive),
+        num_policies=settings.chunk_size or default_chunk(len(archive)),
         num_episodes=settings.num_episodes,
         episode_length=settings.episode_length or archive.env.episode_length,
         backend=settings.backend or archive.env.backend,

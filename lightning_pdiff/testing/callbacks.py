@@ -1,6 +1,6 @@
 """Lightning callbacks for tests of what an interrupted fit does: one raises ``KeyboardInterrupt`` where Ctrl-C
 would (Python raises it in the main thread when SIGINT arrives), so Lightning's own handling runs as it would; one
-says when a fit is inside its training loop and waits there for a real SIGTERM."""
+says when a fit is inside its training loop and waits there for a real SIGTERM; one waits there to be killed."""
 
 from __future__ import annotations
 
@@ -47,3 +47,24 @@ class WaitForSigterm(Callback):
             print(self.marker, flush=True)
             while not trainer.received_sigterm:
                 time.sleep(0.01)
+
+
+class HangAtStep(Callback):
+    """At the end of optimiser step ``step`` of a fit that did not resume from a checkpoint, print ``marker`` and wait
+    until the process is killed: a test kills it there, in the middle of a fit. A resumed fit passes through.
+
+    Args:
+        step: The global step (1-based: after that many optimiser steps).
+        marker: The line printed on stdout.
+    """
+
+    def __init__(self, step: int = 1, marker: str = "waiting to be killed") -> None:
+        self.step = step
+        self.marker = marker
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        if trainer.global_step == self.step and trainer.ckpt_path is None:
+            print(self.marker, flush=True)
+            while True:
+                time.sleep(0.05)
