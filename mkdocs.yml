@@ -18,6 +18,7 @@ nav:
   - Evaluation: evaluation.md
   - Results: results.md
   - Archives: archives.md
+  - Exploring an archive: explorer.md
   - Growing an archive: growing.md
   - Composition and language: composition.md
   - Performance and scale: performance.md

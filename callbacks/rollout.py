@@ -11,7 +11,11 @@ Every ``every_n_epochs`` epochs, at the end of validation, :class:`RolloutEvalua
 3. logs every metric of :func:`~lightning_pdiff.evaluation.fidelity.score_rollouts` as ``rollout/<name>`` on
    every rank (``reward_ratio``, ``measure_js_divergence``, ``mean_error_in_measure``, ``qd_score``,
    ``original_qd_score``, ``qd_ratio``, ``coverage``, ``coverage_ratio``, ``nonfinite_policies``, ...), plus
-   a figure of original vs generated measures and a heatmap of the generated objectives on rank 0.
+   a figure of original vs generated measures and a heatmap of the generated objectives on rank 0, and
+4. on rank 0, replays of ``log_replays`` generated policies (those of the subset's first elites), one deterministic
+   episode each, as animated images ``rollout/replay_<i>`` (:mod:`lightning_pdiff.replay`; TensorBoard's image
+   dashboard plays them), with what they cost in seconds as ``rollout/replay_seconds``. They use the ``recorded``
+   rollout (:mod:`lightning_pdiff.evaluation.rollout`) with one policy per call, compiled once per fit.
 
 The logged values are those ``reconstruction_report`` gives for the subset with ``chunk_size=slice_size``
 and the same seed. The originals are rolled out at the first evaluation only (with the generated policies, in
@@ -45,6 +49,9 @@ log = logging.getLogger(__name__)
 #: kept for imports.
 RolloutPolicySource = PolicySource
 
+#: Width and height of the replays logged to TensorBoard, pixels.
+REPLAY_SIZE = (160, 106)
+
 
 class RolloutEvaluation(L.Callback):
     """Roll out generated policies for a CVT subset of the archive and log QD metrics.
@@ -58,6 +65,7 @@ class RolloutEvaluation(L.Callback):
         seed: Seed of generation and of the episodes' reset keys.
         slice_size: Policies per evaluator call (fixed, so results do not depend on the number of processes).
         log_figures: Log the measure figure and heatmap to TensorBoard on rank 0.
+        log_replays: Generated policies whose replay (one episode) is logged to TensorBoard on rank 0 (0: none).
     """
 
     def __init__(
@@ -70,10 +78,13 @@ class RolloutEvaluation(L.Callback):
         seed: int = 0,
         slice_size: int = 25,
         log_figures: bool = True,
+        log_replays: int = 2,
     ) -> None:
         super().__init__()
         if every_n_epochs <= 0 or n_regions <= 0 or num_episodes <= 0 or slice_size <= 0:
             raise ValueError("every_n_epochs, n_regions, num_episodes and slice_size must be positive")
+        if log_replays < 0:
+            raise ValueError(f"log_replays must be 0 or more, got {log_replays}")
         self.every_n_epochs = every_n_epochs
         self.n_regions = n_regions
         self.num_episodes = num_episodes
@@ -82,6 +93,8 @@ class RolloutEvaluation(L.Callback):
         self.seed = seed
         self.slice_size = slice_size
         self.log_figures = log_figures
+        self.log_replays = int(log_replays)
+        self._replay_evaluator: Any = None
         self._archive: Archive | None = None
         self._indices: np.ndarray | None = None
         self._subset: Archive | None = None
@@ -134,6 +147,11 @@ class RolloutEvaluation(L.Callback):
         self.last_metrics = metrics
         if self.log_figures and trainer.is_global_zero:
             self._log_figures(trainer, arrays)
+        if self.log_replays and trainer.is_global_zero:
+            seconds = self._log_replays(trainer, pl_module)
+            if seconds is not None:
+                # Rank 0 only (the others roll out no replay): not synced, and not for monitoring.
+                pl_module.log("rollout/replay_seconds", seconds, on_step=False, on_epoch=True, rank_zero_only=True)
 
     @torch.no_grad()
     def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> tuple[dict[str, float], dict[str, np.ndarray]]:
@@ -186,6 +204,44 @@ class RolloutEvaluation(L.Callback):
                     title="Generated policies (CVT subset)",
                 )
                 experiment.add_figure("rollout/generated_heatmap", fig, step)
+
+
+    @torch.no_grad()
+    def _log_replays(self, trainer: L.Trainer, pl_module: L.LightningModule) -> float | None:
+        """Roll out and log the replays (module docstring, step 4); the seconds it took, or ``None`` without a
+        TensorBoard logger."""
+        import time
+
+        experiment = getattr(trainer.logger, "experiment", None)
+        if experiment is None or not hasattr(experiment, "_get_file_writer"):
+            return None
+        from lightning_pdiff.evaluation.evaluator import Evaluator
+        from lightning_pdiff.evaluation.fidelity import source_policies
+        from lightning_pdiff.replay import render_replays, tensorboard_image
+
+        start = time.perf_counter()
+        n = min(self.log_replays, len(self._subset))
+        env = self._archive.env
+        if self._replay_evaluator is None:
+            self._replay_evaluator = Evaluator(env.name, self._archive.spec, num_policies=1, num_episodes=1,
+                                               episode_length=self.episode_length or env.episode_length,
+                                               backend=env.backend, chunk_size=1, record=True)
+        was_training = pl_module.training
+        pl_module.eval()
+        try:
+            policies = source_policies(pl_module, self._subset.select(np.arange(n)), self.seed,
+                                       device=pl_module.device)
+        finally:
+            pl_module.train(was_training)
+        with _jax_device_for(pl_module.device, trainer.local_rank):
+            result = self._replay_evaluator.evaluate(*policies, seed=self.seed)
+        writer = experiment._get_file_writer()
+        # Small and at half the page's frame rate: a fit logs them at every evaluation.
+        w, h = REPLAY_SIZE
+        for i, replay in enumerate(render_replays(self._replay_evaluator.env, result, width=w, height=h, fmt="GIF",
+                                                  frame_seconds=0.16)):
+            writer.add_summary(tensorboard_image(f"rollout/replay_{i}", replay, w, h), trainer.global_step)
+        return time.perf_counter() - start
 
 
 def _pin_jax_to(device: torch.device) -> None:

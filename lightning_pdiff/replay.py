@@ -41,7 +41,7 @@ class Replay:
     """One rendered episode.
 
     Attributes:
-        image: The animated WebP.
+        image: The animated WebP (or GIF).
         episode_return: Return up to and including the first ``done``.
         length: Steps until the first ``done`` (at most the episode length).
         measures: Feet-contact fractions over those steps.
@@ -141,8 +141,16 @@ class SideView:
             corners = pos + (signs * size[:3]) @ rot.T
             draw.polygon(_hull([self._px(c, cx) for c in corners]), fill=colour, outline=outline)
 
-    def animation(self, qpos: np.ndarray, dt: float, frame_seconds: float = FRAME_SECONDS) -> tuple[bytes, int]:
-        """An animated WebP of ``qpos`` ``(T, nq)`` (one row per step of ``dt`` seconds), played in real time.
+    def animation(self, qpos: np.ndarray, dt: float, frame_seconds: float = FRAME_SECONDS,
+                  fmt: str = "WEBP") -> tuple[bytes, int]:
+        """An animated image of ``qpos`` ``(T, nq)`` (one row per step of ``dt`` seconds), played in real time.
+
+        Args:
+            qpos: Joint positions, one row per step.
+            dt: Seconds per step.
+            frame_seconds: Simulated seconds per frame (every ``round(frame_seconds / dt)``-th step is drawn, and the
+                last one).
+            fmt: ``WEBP`` (pages) or ``GIF`` (TensorBoard, which shows GIF, PNG and JPEG images only).
 
         Returns:
             The image's bytes and its number of frames.
@@ -155,14 +163,14 @@ class SideView:
         if rows[-1] != len(qpos) - 1:
             rows.append(len(qpos) - 1)  # the last state (a fall, say) is always shown
         frames = [self.frame(qpos[r]) for r in rows]
-        buf = io.BytesIO()
-        ms = max(20, int(round(every * dt * 1000)))
         if len(frames) == 1:
             frames.append(frames[0].copy())  # a still image would not be "animated"; keep one format
-        frames[0].save(buf, format="WEBP", save_all=True, append_images=frames[1:], duration=ms, loop=0,
-                       quality=70, method=4)
-        img = Image.open(io.BytesIO(buf.getvalue()))
-        return buf.getvalue(), int(getattr(img, "n_frames", len(frames)))
+        buf = io.BytesIO()
+        ms = max(20, int(round(every * dt * 1000)))
+        options = {"quality": 70, "method": 4} if fmt == "WEBP" else {"optimize": True}
+        frames[0].save(buf, format=fmt, save_all=True, append_images=frames[1:], duration=ms, loop=0, **options)
+        # The encoder may merge identical frames: count what the image holds.
+        return buf.getvalue(), int(getattr(Image.open(io.BytesIO(buf.getvalue())), "n_frames", 1))
 
 
 def _hull(points: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -199,7 +207,8 @@ def side_view(env: Any, width: int = 240, height: int = 160) -> SideView:
 
 
 def render_replays(env: Any, result: Any, rows: Sequence[int] | None = None, episode: int = 0,
-                   width: int = 240, height: int = 160) -> list[Replay]:
+                   width: int = 240, height: int = 160, fmt: str = "WEBP",
+                   frame_seconds: float = FRAME_SECONDS) -> list[Replay]:
     """One :class:`Replay` per policy row of a recorded evaluation (``Evaluator(..., record=True)``).
 
     Args:
@@ -209,6 +218,8 @@ def render_replays(env: Any, result: Any, rows: Sequence[int] | None = None, epi
         episode: Which of each policy's episodes.
         width: Image width, pixels.
         height: Image height, pixels.
+        fmt: Image format (:meth:`SideView.animation`).
+        frame_seconds: Simulated seconds per frame.
 
     Raises:
         ValueError: the result was not recorded.
@@ -219,7 +230,7 @@ def render_replays(env: Any, result: Any, rows: Sequence[int] | None = None, epi
     out = []
     for r in range(len(result.objectives)) if rows is None else rows:
         length = int(result.episode_lengths[r, episode])
-        image, frames = view.animation(result.qpos[r, episode, : length + 1], env.dt)
+        image, frames = view.animation(result.qpos[r, episode, : length + 1], env.dt, frame_seconds, fmt)
         out.append(Replay(image, float(result.episode_returns[r, episode]), length,
                           tuple(float(m) for m in result.episode_measures[r, episode]), frames))
     return out
@@ -253,3 +264,12 @@ def replay_page(title: str, replays: Sequence[tuple[str, Replay]]) -> str:
     figures = "\n".join(replay_figure(caption, r) for caption, r in replays)
     facts = json.dumps([{"caption": c, **r.facts()} for c, r in replays]).replace("</", "<\\/")
     return _PAGE.format(title=html.escape(title), figures=figures, facts=facts)
+
+
+def tensorboard_image(tag: str, replay: Replay, width: int = 240, height: int = 160) -> Any:
+    """A TensorBoard ``Summary`` holding an animated GIF replay as an image (TensorBoard's image dashboard shows
+    it playing); write it with ``writer._get_file_writer().add_summary(summary, step)``."""
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=replay.image)
+    return Summary(value=[Summary.Value(tag=tag, image=image)])

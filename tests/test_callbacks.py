@@ -147,6 +147,12 @@ def test_fit_logs_rollout_metrics_and_figures(fitted):
         assert tag in ea.Tags()["images"]
         images = ea.Images(tag)
         assert len(images) == 2 and all(im.width > 0 and im.height > 0 for im in images)
+    # Replays of two generated policies at each evaluation: animated GIFs (TensorBoard plays them), with their cost.
+    for tag in ("rollout/replay_0", "rollout/replay_1"):
+        images = ea.Images(tag)
+        assert len(images) == 2 and all(im.encoded_image_string[:6] == b"GIF89a" for im in images)
+    assert "rollout/replay_2" not in ea.Tags()["images"]
+    assert len(ea.Scalars("rollout/replay_seconds")) == 2
     # The usual training metrics are there too.
     assert {"train/loss", "val/loss"} <= set(scalars)
 
