@@ -41,3 +41,30 @@ def test_the_heatmap_draws_and_a_click_plays_a_replay_offline(page, tmp_path):
     assert requests and all(url.startswith(("file:", "data:")) for url in requests), requests
     for name in ("page", "first", "second"):
         (tmp_path / f"{name}.png").write_bytes(seen[name])
+
+
+@pytest.mark.slow
+def test_a_served_page_rolls_out_a_clicked_cell_on_request(page):
+    """``pdiff explore --serve``: a cell without a precomputed replay is rolled out by the localhost server."""
+    import threading
+
+    from lightning_pdiff.archive import load_archive
+    from lightning_pdiff.explore import Explorer, make_server
+    from lightning_pdiff.testing.browser import served_walkthrough
+
+    archive = load_archive(page.parent.parent / "walker2d_small.safetensors")
+    explorer = Explorer(archive, {"name": "walker2d", "backend": "spring", "episode_length": 50}, chunk_size=1)
+    server = make_server(explorer, page.parent, port=0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    base = f"http://127.0.0.1:{server.server_address[1]}/"
+    try:
+        with Browser() as browser:
+            seen = served_walkthrough(browser, base + "index.html")
+            errors, requests = list(browser.errors), list(browser.requests)
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert seen["images"] == 1 and distinct_colours(seen["screenshot"]) > 10
+    assert errors == [], errors
+    assert f"{base}api/cell?c={seen['cell']}" in requests
+    assert all(url.startswith((base, "data:")) for url in requests), requests

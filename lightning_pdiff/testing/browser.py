@@ -1,7 +1,7 @@
 """Headless Chromium driven through its DevTools protocol, for tests of the pages this project writes.
 
 :class:`Browser` starts Debian's ``chromium`` (``apt-get install -y chromium``) headless, with a fresh profile, no
-background networking and every host name unresolvable, and talks to it over the DevTools websocket
+background networking and every host name but 127.0.0.1 unresolvable, and talks to it over the DevTools websocket
 (``websockets``' synchronous client). It records what a test needs to check a page: console errors, uncaught
 exceptions, and every URL the page asked for.
 """
@@ -26,7 +26,7 @@ INSTALL = "apt-get update && apt-get install -y chromium"
 _FLAGS = (
     "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
     "--disable-component-update", "--disable-sync", "--disable-quic", "--disable-extensions",
-    "--host-resolver-rules=MAP * ~NOTFOUND", "--remote-debugging-port=0", "--hide-scrollbars",
+    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", "--remote-debugging-port=0", "--hide-scrollbars",
 )
 
 
@@ -233,3 +233,23 @@ def explorer_walkthrough(browser: Browser, page: str | os.PathLike, timeout: flo
     browser.pump(0.2)
     return {"heatmap_colours": colours, "cell": cell, "images": images, "first": first, "second": second,
             "page": browser.screenshot()}
+
+
+#: Viewport coordinates of the first occupied cell without a precomputed replay, and the cell.
+_FIRST_WITHOUT_ENTRY = """(() => { const c = D.objective.findIndex((v, i) => v !== null && !D.entries[String(i)]);
+  if (c < 0) return null; const [x, y] = cellXY(c); const r = canvas.getBoundingClientRect();
+  return [r.left + x + CW / 2, r.top + y + CH / 2, c]; })()"""
+
+
+def served_walkthrough(browser: Browser, url: str, timeout: float = 300.0) -> dict[str, Any]:
+    """Open a served explorer page (``pdiff explore --serve``), click an occupied cell that has no precomputed
+    replay, and wait for the server's replay.
+
+    Returns:
+        ``cell`` (clicked), ``images`` (replays shown), ``screenshot`` (PNG of the first replay).
+    """
+    browser.open(url)
+    x, y, cell = browser.evaluate(_FIRST_WITHOUT_ENTRY)
+    browser.click(x, y)
+    images = browser.wait_for(_IMAGES_READY, timeout)
+    return {"cell": cell, "images": images, "screenshot": browser.screenshot(browser.evaluate(_FIRST_IMAGE))}
