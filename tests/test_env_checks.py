@@ -195,6 +195,19 @@ def test_known_max_isa_in_any_case():
         check_xla_flags("--xla_cpu_max_isa=AVX2", machine="arm64")
 
 
+def test_a_process_that_built_its_env_refuses_bad_xla_flags_too(monkeypatch):
+    """The envs are built once per process: a command run after another in the same process (the suite's workers,
+    a notebook) must still refuse the flag, not roll out on the env built before."""
+    from lightning_pdiff.evaluation.rollout import shared_env
+
+    env = shared_env("walker2d", "spring")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX3")
+    with pytest.raises(XlaFlagsError, match="AVX3"):
+        shared_env("walker2d", "spring")
+    monkeypatch.delenv("XLA_FLAGS")
+    assert shared_env("walker2d", "spring") is env
+
+
 def test_bad_xla_flags_are_refused_before_brax_starts(monkeypatch, tmp_path, tiny_models, capsys, no_env_builds):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX3")
     with pytest.raises(XlaFlagsError):

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from lightning_pdiff.archive.spec import OBS_NORM_EPS, PolicySpec
 from lightning_pdiff.envs.locomotion import LocomotionEnv, make_env
+from lightning_pdiff.platform import check_xla_flags
 
 Variant = Literal["scored", "recorded", "composed"]
 VARIANTS: tuple[str, ...] = ("scored", "recorded", "composed")
@@ -82,7 +83,13 @@ def clear_compiled_rollouts() -> None:
 
 
 def shared_env(name: str, backend: str, allow_contactless: bool = False) -> LocomotionEnv:
-    """The process's one :class:`LocomotionEnv` per (name, backend) (rollouts compiled for it are cached)."""
+    """The process's one :class:`LocomotionEnv` per (name, backend) (rollouts compiled for it are cached).
+
+    Raises:
+        XlaFlagsError: ``XLA_FLAGS`` caps XLA at an instruction set it does not know; checked on every call, so a
+            process that built its env earlier refuses the flag too.
+    """
+    check_xla_flags()
     key = (name, backend, allow_contactless)
     if key not in _ENVS:
         _ENVS[key] = make_env(name, backend, allow_contactless=allow_contactless)
