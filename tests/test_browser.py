@@ -68,3 +68,34 @@ def test_a_served_page_rolls_out_a_clicked_cell_on_request(page):
     assert errors == [], errors
     assert f"{base}api/cell?c={seen['cell']}" in requests
     assert all(url.startswith((base, "data:")) for url in requests), requests
+
+
+@pytest.mark.slow
+def test_a_rendered_episode_plays_offline(page, tmp_path):
+    """``pdiff sample --render``'s page (render_episode_html): its replay moves in the browser, nothing is fetched."""
+    import time
+
+    import torch
+
+    from lightning_pdiff.archive import load_archive
+    from lightning_pdiff.deploy import DeployedPolicy, render_episode_html
+    from lightning_pdiff.testing.browser import file_url
+
+    archive = load_archive(page.parent.parent / "walker2d_small.safetensors")
+    policy = DeployedPolicy.from_flat(archive.spec, *(torch.from_numpy(a[0].copy()) for a in
+                                                      (archive.params, archive.obs_mean, archive.obs_var)),
+                                      metadata={"env": {"name": "walker2d", "episode_length": 50}})
+    episode = render_episode_html(policy, tmp_path / "episode.html")
+    with Browser() as browser:
+        browser.open(file_url(episode.path))
+        browser.wait_for("[...document.images].every(i => i.complete && i.naturalWidth > 0)")
+        clip = browser.evaluate("(() => { const r = document.images[0].getBoundingClientRect(); "
+                                "return {x: r.left, y: r.top, width: r.width, height: r.height}; })()")
+        first = second = browser.screenshot(clip)
+        deadline = time.monotonic() + 120
+        while second == first and time.monotonic() < deadline:
+            browser.pump(0.25)
+            second = browser.screenshot(clip)
+        errors, requests = list(browser.errors), list(browser.requests)
+    assert first != second and distinct_colours(first) > 10
+    assert errors == [] and all(url.startswith(("file:", "data:")) for url in requests), (errors, requests)
