@@ -82,10 +82,12 @@ def test_compression_counts_the_decoder_and_the_diffusion_network(tiny_models):
 
 def test_command_modules_do_not_import_each_other():
     """Shared options come from cli/options.py, and the helpers every command may use (what Ctrl-C kept, a fit's
-    progress lines) from their own modules; only the registries (main, evaluate) name the commands, and quickstart
-    runs the Lightning CLI."""
+    progress lines) from their own modules; only the registries (main, evaluate) name the commands, quickstart
+    runs the Lightning CLI, and distill runs it and then ``evaluate reconstruct`` through pdiff's own parser (its
+    progress lines in distill_progress)."""
     shared = {f"lightning_pdiff.cli.{name}" for name in ("options", "interrupt", "interrupt_fit", "progress")}
-    allowed = {"main.py": None, "evaluate.py": None, "quickstart.py": {"lightning_pdiff.cli.lightning"}}
+    allowed = {"main.py": None, "evaluate.py": None, "quickstart.py": {"lightning_pdiff.cli.lightning"},
+               "distill.py": {f"lightning_pdiff.cli.{name}" for name in ("lightning", "main", "distill_progress")}}
     for path in CLI.glob("*.py"):
         imported = set()
         for node in ast.walk(ast.parse(path.read_text())):
