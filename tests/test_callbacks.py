@@ -280,6 +280,7 @@ def _check_ddp_rollouts(run: Path, epochs: int) -> None:
         assert ea.Scalars(name)[-1].value == value
 
 
+@pytest.mark.long
 def test_ddp_rollouts_are_identical_on_both_ranks_and_equal_single_process(tmp_path, archive_path):
     pdiff(tmp_path, _command("fit", archive_path, "--trainer.strategy=ddp", "--trainer.devices=2",
                              f"--trainer.callbacks+={PROBE}"), "ddp_fit.log")
@@ -297,6 +298,7 @@ TEXT_LDM = ("--model.init_args.conditioning=text", f"--model.init_args.text_enco
             "--data.init_args.use_labels=true")
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("extra", [pytest.param((), id="measures"), pytest.param(TEXT_LDM, id="text")])
 def test_ldm_ddp_rollouts_equal_single_process(tmp_path, tiny_models, extra):
     """A 1-epoch LDM fit on 2 processes (DDP refuses to train when a trainable parameter gets no gradient, e.g. the
