@@ -63,8 +63,11 @@ def make_repertoire(out: Path, hidden: tuple[int, ...], grid: int, iterations: i
         key, k = jax.random.split(key)
         repertoire, emitter_state, metrics = update(repertoire, emitter_state, k)
     flat = jax.vmap(lambda g: ravel_pytree(g)[0])(repertoire.genotypes)
-    np.savez(out, genotypes=np.asarray(flat), fitnesses=np.asarray(repertoire.fitnesses),
-             descriptors=np.asarray(repertoire.descriptors), centroids=np.asarray(repertoire.centroids))
+    from lightning_pdiff.archive.files import atomic_writer
+
+    with atomic_writer(out) as f:
+        np.savez(f, genotypes=np.asarray(flat), fitnesses=np.asarray(repertoire.fitnesses),
+                 descriptors=np.asarray(repertoire.descriptors), centroids=np.asarray(repertoire.centroids))
     filled = int(np.sum(np.asarray(repertoire.fitnesses) > -np.inf))
     print(f"QDax MAP-Elites: {filled} of {grid * grid} cells after {iterations} iterations of {batch}, "
           f"{time.perf_counter() - t0:.0f} s; wrote {out}")
