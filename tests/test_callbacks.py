@@ -268,7 +268,10 @@ def _check_ddp_rollouts(run: Path, epochs: int) -> None:
         assert rank0["world_size"] == rank1["world_size"] == 2
         assert set(rank0["computed"]) == set(ROLLOUT_METRICS)
         assert rank0["computed"] == rank1["computed"], f"epoch {epoch}: ranks disagree"
-        assert rank0["logged"] == rank1["logged"], f"epoch {epoch}: ranks logged different values"
+        # Rank 0 alone renders the replays and logs what they cost; every other value is logged by both ranks.
+        shared = {k: v for k, v in rank0["logged"].items() if k != "rollout/replay_seconds"}
+        assert shared == rank1["logged"], f"epoch {epoch}: ranks logged different values"
+        assert "rollout/replay_seconds" in rank0["logged"]
         for name, value in rank0["computed"].items():
             assert rank0["logged"][f"rollout/{name}"] == float(np.float32(value))
     single, last = records[("validate", 0, 0)], records[("fit", epochs - 1, 0)]
