@@ -50,6 +50,12 @@ _ACTION_CHECKPOINT = {
 }
 
 
+#: The rollouts during training (TensorBoard's ``rollout/*`` curves; no stage hands on a checkpoint they choose):
+#: 2 episodes per policy, the reports' protocol, instead of a fit's 10. At 1000 steps a rollout of the 50 regions
+#: then takes about 12 s on one core instead of 37 s (docs/performance.md, "Distilling on two cores").
+_ROLLOUT = {"num_episodes": 2}
+
+
 def _vae_stage(name: str, trains: str, steps: int, extra: dict[str, Any], inputs: dict[str, str]) -> dict[str, Any]:
     return {
         "name": name,
@@ -64,6 +70,7 @@ def _vae_stage(name: str, trains: str, steps: int, extra: dict[str, Any], inputs
                      "init_args": {"batch_size": 32, "val_fraction": 0.0}},
             "trainer": {"gradient_clip_val": 1.0},
             "checkpoint": dict(_ACTION_CHECKPOINT),
+            "rollout": dict(_ROLLOUT),
         },
     }
 
@@ -92,6 +99,7 @@ DEFAULT_RECIPE: dict[str, Any] = {
                           "init_args": {"conditioning": "measures", "lr": 2.0e-3}},
                 "data": {"class_path": "lightning_pdiff.data.LatentDataModule",
                          "init_args": {"batch_size": 128, "val_fraction": 0.0}},
+                "rollout": dict(_ROLLOUT),
             },
         },
     ],

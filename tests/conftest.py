@@ -50,6 +50,18 @@ def _one_torch_thread():
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _one_rollout_device():
+    """One JAX CPU device per test process, as before the evaluations spread over one device per core: the suite's
+    workers already take a core each (the two-device checks start processes of their own)."""
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", 1)
+    except RuntimeError:  # JAX started already (a plugin ran it): whatever it has
+        pass
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _private_rollout_cache(tmp_path_factory):
     """The commands' rollout cache lives in the test session's temporary folder, never in the user's."""
     mp = pytest.MonkeyPatch()

@@ -28,7 +28,7 @@ TINY_RECIPE = REPO / "tests" / "conf" / "distill_tiny.yaml"
 SHIPPED = REPO / "data" / "walker2d_cma_50x50_t1000.safetensors"
 #: The reports' rollouts at the shape every evaluation test compiles (tests/conftest.py's EVAL_ROLLOUT_ARGS: chunks
 #: of 4, 2 episodes, the archive's 50 steps).
-TINY_ARGS = ["--recipe", str(TINY_RECIPE), "--chunk-size", "4", "--episodes", "2"]
+TINY_ARGS = ["--recipe", str(TINY_RECIPE), "--chunk-size", "4", "--episodes", "2", "--threads", "1"]
 SAFETY_S = 600  # only against a hang: nothing waits for a fixed time
 
 # build_cli(args) under pytest also sees pytest's own sys.argv: Lightning warns about having both.
@@ -87,7 +87,8 @@ def test_steps_per_epoch_is_the_data_modules(n, tmp_path):
 
 def test_the_plan_of_the_shipped_archive_is_the_1000_step_configs(tmp_path, monkeypatch):
     """The shipped 1,235-elite archive trains as conf/walker2d_1000/ did: every setting, step and cadence the same;
-    only the run folders differ, and the budget, in steps (max_steps) where the configs count epochs."""
+    only the run folders differ, the budget, in steps (max_steps) where the configs count epochs, and the
+    training rollouts' episodes."""
     from test_configs import printed
 
     from lightning_pdiff.archive import load_archive
@@ -110,7 +111,10 @@ def test_the_plan_of_the_shipped_archive_is_the_1000_step_configs(tmp_path, monk
         shipped = printed("--config", str(REPO / "conf" / "walker2d_1000" / f"{folders[plan.name]}.yaml"))
         assert shipped["trainer"].pop("max_steps") == -1
         assert shipped["trainer"].pop("max_epochs") == plan.epochs
-        assert yaml.safe_load(text) == shipped, plan.name
+        # The rollouts during training use the reports' 2 episodes; they choose no checkpoint a stage hands on.
+        ours = yaml.safe_load(text)
+        assert ours["rollout"].pop("num_episodes") == 2 and shipped["rollout"].pop("num_episodes") == 10
+        assert ours == shipped, plan.name
 
 
 def test_print_plan_prints_configs_pdiff_fit_accepts(tmp_path, monkeypatch):
@@ -215,7 +219,7 @@ def test_a_tiny_archive_end_to_end(distilled):
     assert ldm["coverage_vs_noise_floor"] == pytest.approx(ldm["coverage_ratio"] / ldm["noise_floor_coverage_ratio"])
     assert ldm["compression_ratio"] > 0 and "qd_vs_noise_floor" in ldm
     assert summary["archive"]["content_sha256"] and summary["archive"]["elites"] == 30
-    assert summary["command"] == f"pdiff distill a.safetensors --out d --chunk-size 4 --recipe {TINY_RECIPE}"
+    assert summary["command"] == f"pdiff distill a.safetensors --out d --chunk-size 4 --recipe {TINY_RECIPE} --threads 1"
     # The progress lines: stage k of n, what it trains, its steps; then the printed summary.
     assert "stage 1 of 3 (vae/1_params): the tiny VAE on the parameter loss, 6 optimiser steps" in out
     assert "stage 3 of 3 (ldm) trained: step 4 of 4" in out
@@ -323,6 +327,6 @@ def test_ctrl_c_exits_130_with_the_command_that_goes_on(tmp_path, monkeypatch):
     [line] = pdiff_lines(err)
     last = tmp_path / "d" / "vae" / "1_params" / "checkpoints" / "last.ckpt"
     assert line.startswith(f"pdiff: interrupted: kept the checkpoint {last} (epoch 0); to go on, ")
-    assert line.endswith(f"to go on, run pdiff distill a.safetensors --out d --chunk-size 4 --recipe {recipe} (it "
+    assert line.endswith(f"to go on, run pdiff distill a.safetensors --out d --chunk-size 4 --recipe {recipe} --threads 1 (it "
                          "skips the finished stages and goes on from the last checkpoint)")
     assert "Traceback" not in err

@@ -58,6 +58,9 @@ def _add_rollout_options(p: argparse.ArgumentParser) -> None:
                    "memory budget; on a GPU what the memory budget allows)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="repeat with each seed (reset keys and sampling); report mean and std")
+    p.add_argument("--devices", type=int,
+                   help="JAX devices the rollouts are spread over (default: on a CPU one per usable core, which "
+                   "rolls chunks out side by side; the figures do not change)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report in --out")
     p.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard events")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -165,11 +168,17 @@ def write_outputs(out: Path, report: dict[str, Any], results: list[SeedResult], 
 
 
 def _settings(args: argparse.Namespace) -> RolloutSettings:
-    from lightning_pdiff.evaluation.fidelity import RolloutSettings
+    from lightning_pdiff.evaluation.fidelity import RolloutSettings, rollout_devices
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
-    return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size)
+    if args.devices is not None and args.devices <= 0:
+        raise ValueError(f"--devices: {args.devices} is not a positive number of devices (e.g. --devices 2)")
+    try:
+        devices = rollout_devices(args.devices)
+    except RuntimeError as e:
+        raise ValueError(f"--devices {args.devices}: {e}") from e
+    return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size, devices=devices)
 
 
 def _cache(args: argparse.Namespace) -> RolloutCache | None:

@@ -59,6 +59,8 @@ class RolloutSettings:
         chunk_size: Policies per compiled rollout call (None: at most 64 on a CPU, within a memory budget; from the
             memory budget alone on an accelerator).
         generate_batch: Elites passed to the source at once.
+        devices: JAX devices the chunks are spread over (two CPU devices: two cores roll out two chunks at once).
+            The chunk size stays the one a single device compiles, so the results equal one device's bit for bit.
     """
 
     num_episodes: int = 50
@@ -66,6 +68,7 @@ class RolloutSettings:
     backend: str | None = None
     chunk_size: int | None = None
     generate_batch: int = 512
+    devices: int = 1
 
 
 @dataclasses.dataclass
@@ -131,19 +134,59 @@ def default_chunk(num_policies: int) -> int:
     return min(CPU_CHUNK, num_policies) if jax.default_backend() == "cpu" else num_policies
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (``taskset`` and cgroup CPU sets count; at least 1)."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def rollout_devices(requested: int | None = None) -> int:
+    """The JAX devices an evaluation spreads its chunks over.
+
+    ``None`` (the default of ``--devices``): on a CPU one device per usable core (:func:`usable_cores`), as many as
+    JAX can still be given; JAX fixes its CPU device count when it first runs, so a process that has rolled out
+    already keeps the devices it has. On an accelerator, 1. A number: exactly that many (1 always works; more
+    raises :class:`RuntimeError` when JAX has started with fewer).
+    """
+    from lightning_pdiff.evaluation.evaluator import use_host_devices
+
+    if requested is not None:
+        return 1 if requested == 1 else len(use_host_devices(requested))
+    import jax
+
+    cores = usable_cores()
+    if cores > 1 and jax.config.jax_num_cpu_devices < cores:
+        try:
+            jax.config.update("jax_num_cpu_devices", cores)
+        except RuntimeError:  # JAX has started: keep what it has
+            pass
+    devices = jax.devices()
+    if devices[0].platform != "cpu":
+        return 1
+    return max(1, min(cores, len(devices)))
+
+
 def make_evaluator(archive: Archive, settings: RolloutSettings) -> Any:
     """The Brax evaluator for ``archive``'s env, compiled lazily for ``settings``' shape (without a chunk size:
     :func:`default_chunk`'s, within the memory budget)."""
     from lightning_pdiff.evaluation.evaluator import Evaluator
 
+    num_policies = settings.chunk_size or default_chunk(len(archive))
     return Evaluator(
         archive.env.name,
         archive.spec,
-        num_policies=settings.chunk_size or default_chunk(len(archive)),
+        num_policies=num_policies,
         num_episodes=settings.num_episodes,
         episode_length=settings.episode_length or archive.env.episode_length,
         backend=settings.backend or archive.env.backend,
-        chunk_size=settings.chunk_size,
+        # With several devices the Evaluator would choose its chunk for a share of the batch: name the one-device
+        # chunk, so that --devices changes the wall time and not the numbers.
+        chunk_size=settings.chunk_size if settings.devices == 1 else (settings.chunk_size or num_policies),
+        devices=settings.devices,
     )
 
 
