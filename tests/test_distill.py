@@ -28,7 +28,7 @@ TINY_RECIPE = REPO / "tests" / "conf" / "distill_tiny.yaml"
 SHIPPED = REPO / "data" / "walker2d_cma_50x50_t1000.safetensors"
 #: The reports' rollouts at the shape every evaluation test compiles (tests/conftest.py's EVAL_ROLLOUT_ARGS: chunks
 #: of 4, 2 episodes, the archive's 50 steps).
-TINY_ARGS = ["--recipe", str(TINY_RECIPE), "--chunk-size", "4", "--episodes", "2", "--threads", "1"]
+TINY_ARGS = ["--recipe", str(TINY_RECIPE), "--chunk-size", "4", "--episodes", "2"]
 SAFETY_S = 600  # only against a hang: nothing waits for a fixed time
 
 # build_cli(args) under pytest also sees pytest's own sys.argv: Lightning warns about having both.
@@ -154,6 +154,55 @@ def test_an_archive_of_another_format_is_converted_first(archive_files, tmp_path
     assert {d["data"]["init_args"]["archive_path"] for d in docs} == {"d/archive.safetensors"}
 
 
+def qdax_npz(path: Path, n: int = 30) -> Path:
+    """A QDax repertoire as an .npz, as a QDax 0.5 user stores one (genotypes, fitnesses, descriptors, centroids):
+    every cell of a 10x10 Euclidean grid a row, the empty ones at fitness -inf, the MLP genotypes in flax's
+    ravelled order (the inverse of :func:`lightning_pdiff.archive.qdax.genotype_permutation`)."""
+    import numpy as np
+
+    from lightning_pdiff.archive.qdax import genotype_permutation
+
+    spec = PolicySpec(17, 6, (16, 16), has_logstd=False)
+    archive = make_archive(n, spec, grid_dims=(10, 10), seed=1, episode_length=50)
+    cells = archive.grid.cell_index(archive.measures)
+    centres = (np.stack(np.meshgrid(np.arange(10), np.arange(10), indexing="ij"), -1).reshape(-1, 2) + 0.5) / 10
+    genotypes = np.zeros((100, spec.num_params), np.float32)
+    genotypes[cells] = archive.params[:, np.argsort(genotype_permutation(spec))]
+    fitnesses = np.full((100, 1), -np.inf, np.float32)
+    fitnesses[cells, 0] = archive.objectives
+    descriptors = centres.astype(np.float32)
+    descriptors[cells] = archive.measures
+    np.savez(path, genotypes=genotypes, fitnesses=fitnesses, descriptors=descriptors, centroids=centres)
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("source", ["ppga", "pyribs", "qdax"])
+def test_a_ppga_pyribs_or_qdax_archive_distils_with_one_command(source, archive_files, tmp_path, monkeypatch):
+    """The one command on each foreign format, read with the options `pdiff archive info` takes: every stage
+    trains on the native copy in DIR, and the LDM's report covers the source's elites."""
+    monkeypatch.chdir(tmp_path)
+    if source == "qdax":
+        path = qdax_npz(tmp_path / "repertoire.npz")
+        reading = ["--env", "walker2d", "--hidden-sizes", "16", "16", "--activation", "tanh", "--final-activation",
+                   "none", "--episode-length", "50"]
+        elites = 30
+    else:
+        path = archive_files[source]
+        # A PPGA pickle is read as Brax v1's (the research code's), which current Brax cannot replay: a PPGA run on
+        # current Brax states its pipeline.
+        reading = ["--trust-pickle", "--env", "walker2d", "--episode-length", "50", "--backend", "spring"]
+        elites = 40
+    code, out, err = distill(str(path), *reading, "--out", "d", *TINY_ARGS, "--no-vae-report")
+    assert code == 0, err[-3000:]
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert summary["archive"]["elites"] == elites and summary["archive"]["trained_on"] == "d/archive.safetensors"
+    report = json.loads((tmp_path / "d" / "report" / "report.json").read_text())
+    assert report["num_elites"] == elites and report["env"] == "walker2d" and report["episode_length"] == 50
+    assert 0 < summary["reports"]["report"]["coverage_ratio"] <= 1.5
+    assert not (tmp_path / "d" / "report_vae").exists()
+
+
 def test_a_bad_recipe_is_refused_in_one_line(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     tiny_archive(tmp_path / "a.safetensors")
@@ -219,7 +268,7 @@ def test_a_tiny_archive_end_to_end(distilled):
     assert ldm["coverage_vs_noise_floor"] == pytest.approx(ldm["coverage_ratio"] / ldm["noise_floor_coverage_ratio"])
     assert ldm["compression_ratio"] > 0 and "qd_vs_noise_floor" in ldm
     assert summary["archive"]["content_sha256"] and summary["archive"]["elites"] == 30
-    assert summary["command"] == f"pdiff distill a.safetensors --out d --chunk-size 4 --recipe {TINY_RECIPE} --threads 1"
+    assert summary["command"] == f"pdiff distill a.safetensors --out d --chunk-size 4 --recipe {TINY_RECIPE}"
     # The progress lines: stage k of n, what it trains, its steps; then the printed summary.
     assert "stage 1 of 3 (vae/1_params): the tiny VAE on the parameter loss, 6 optimiser steps" in out
     assert "stage 3 of 3 (ldm) trained: step 4 of 4" in out
@@ -327,6 +376,6 @@ def test_ctrl_c_exits_130_with_the_command_that_goes_on(tmp_path, monkeypatch):
     [line] = pdiff_lines(err)
     last = tmp_path / "d" / "vae" / "1_params" / "checkpoints" / "last.ckpt"
     assert line.startswith(f"pdiff: interrupted: kept the checkpoint {last} (epoch 0); to go on, ")
-    assert line.endswith(f"to go on, run pdiff distill a.safetensors --out d --chunk-size 4 --recipe {recipe} --threads 1 (it "
+    assert line.endswith(f"to go on, run pdiff distill a.safetensors --out d --chunk-size 4 --recipe {recipe} (it "
                          "skips the finished stages and goes on from the last checkpoint)")
     assert "Traceback" not in err

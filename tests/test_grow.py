@@ -3,6 +3,7 @@ a killed run resumes, an unfinished run is not started over, bad input is refuse
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -73,6 +74,19 @@ def test_origins_are_optional_per_elite_codes_in_the_native_file(tmp_path):
     archive.extras["origin"] = np.array([0, 1, 7, 1, 0, 2], np.uint8)
     with pytest.raises(ArchiveError, match="codes outside"):
         elite_origins(archive)
+
+
+def test_archive_info_counts_the_origins(tmp_path, capsys):
+    archive = make_archive(6, grid_dims=(10, 10), seed=1)
+    plain = save_archive(archive, tmp_path / "plain.safetensors")
+    archive.extras["origin"] = np.array([0, 1, 2, 1, 0, 1], np.uint8)
+    grown = save_archive(archive, tmp_path / "grown.safetensors")
+    assert main(["archive", "info", str(grown)]) == 0
+    assert "origins       archive 2, model 3, emitter 1 " in capsys.readouterr().out
+    assert main(["archive", "info", str(grown), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["origins"] == {"archive": 2, "model": 3, "emitter": 1}
+    assert main(["archive", "info", str(plain)]) == 0
+    assert "origins" not in capsys.readouterr().out  # a file that records none
 
 
 # ------------------------------------------------------------------------------------------- end to end

@@ -392,3 +392,23 @@ def test_text_via_measures_reconstructs_from_labels_and_scores_them(tiny_models,
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expected in err[0], err
         assert not refused.exists() or not (refused / "report.json").exists()
+
+
+@pytest.mark.long
+def test_two_rollout_devices_give_the_one_device_report(tiny_models, tmp_path):
+    """``--devices 2`` (a fresh process with two JAX CPU devices, two chunks rolled out at once) writes the report
+    ``--devices 1`` writes in this one-device process, figure for figure: without --chunk-size, the chunk stays
+    the one a single device chooses."""
+    import os
+    import subprocess
+    import sys
+
+    common = ["evaluate", "reconstruct", "--checkpoint", str(tiny_models["ldm"]), "--seeds", "0", "--no-tensorboard",
+              "--quiet", "--no-rollout-cache", "--episodes", "2", "--episode-length", "50"]
+    assert _run(*common, "--out", str(tmp_path / "one"), "--devices", "1") == 0
+    proc = subprocess.run([sys.executable, "-m", "lightning_pdiff.cli.main", *common, "--out", str(tmp_path / "two"),
+                           "--devices", "2"], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    one, two = _report(tmp_path / "one"), _report(tmp_path / "two")
+    for key in REPORT_KEYS:
+        assert one[key] == two[key], key

@@ -52,9 +52,11 @@ COLUMNS = {
     "trials": lambda r: r["num_trials"],
     "episodes": lambda r: r["num_episodes"],
     "seeds": lambda r: r["seeds"],
+    "coverage / floor": lambda r: r["coverage_ratio"] / r["noise_floor_coverage_ratio"],
+    "QD / floor": lambda r: r["qd_ratio"] / r["noise_floor_qd_ratio"],
 }
 #: Columns that are not figures of a report.
-FREE = {"machine", "report"}
+FREE = {"machine", "report", "recipe", "distill wall time"}
 
 
 def _std_key(column: str) -> str:

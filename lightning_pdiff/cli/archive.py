@@ -26,6 +26,15 @@ def cmd_info(args: argparse.Namespace) -> int:
     summary["file_bytes"] = sum(f.stat().st_size for f in files)
     summary["sha256"] = file_sha256(*files)
     summary["content_sha256"] = archive.content_sha256()
+    origins = None
+    if "origin" in archive.extras:  # recorded by `pdiff archive grow`
+        from collections import Counter
+
+        from lightning_pdiff.archive.native import ORIGINS, elite_origins
+
+        counts = Counter(elite_origins(archive))
+        origins = {name: counts.get(name, 0) for name in ORIGINS}
+        summary["origins"] = origins
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -43,6 +52,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         + (f", {summary['qd_score_ppga']:,.1f} (PPGA offset)" if summary["qd_score_ppga"] is not None else ""),
         f"env           {env['name']} / {env['backend']} / {env['episode_length']} steps" if env else "env           unknown",
         f"labels        {'yes' if summary['has_labels'] else 'no'}",
+        *([f"origins       " + ", ".join(f"{name} {count:,}" for name, count in origins.items())
+           + " (where each elite came from: the starting archive, the model, a QD emitter)"] if origins else []),
         f"size          {summary['file_bytes']:,} bytes on disk, {summary['array_bytes']:,} bytes as float32",
         f"sha256        {summary['sha256']} " + (
             "(the file; it also records the generator's timings)" if len(files) == 1 else

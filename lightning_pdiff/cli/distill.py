@@ -205,6 +205,8 @@ def _report(checkpoint: Path, out: Path, args: argparse.Namespace) -> dict[str, 
     if args.chunk_size is not None:
         words += ["--chunk-size", str(args.chunk_size)]
     words += ["--devices", str(args.report_devices)]
+    if not sys.stderr.isatty():  # a log gets the plain report lines, not a bar redrawn in place
+        words.append("--quiet")
     parsed = build_tool_parser().parse_args(words)
     parsed.func(parsed)
     return json.loads((out / "report.json").read_text())
@@ -227,7 +229,7 @@ def report_summary(report: Mapping[str, Any]) -> dict[str, Any]:
 def cmd_distill(args: argparse.Namespace) -> int:
     if args.episodes <= 0:
         raise ValueError(f"--episodes: {args.episodes} is not a positive number of episodes (e.g. --episodes 2)")
-    if args.threads is not None and args.threads <= 0:
+    if args.threads <= 0:
         raise ValueError(f"--threads: {args.threads} is not a positive number of threads (e.g. --threads 1)")
     if args.chunk_size is not None and args.chunk_size <= 0:
         raise ValueError(f"--chunk-size: {args.chunk_size} is not a positive number of policies")
@@ -259,16 +261,16 @@ def cmd_distill(args: argparse.Namespace) -> int:
 
     import torch
 
-    from lightning_pdiff.evaluation.fidelity import rollout_devices, usable_cores
+    from lightning_pdiff.evaluation.fidelity import rollout_devices
 
     # Before anything runs JAX: the reports spread their rollouts over one CPU device per core.
     try:
         args.report_devices = rollout_devices(args.devices)
     except RuntimeError as e:
         raise ValueError(f"--devices {args.devices}: {e}") from e
-    # Two intra-op threads where two cores are free: x1.08 on stage 1, x1.76 on the action-loss stages
-    # (docs/performance.md, "Distilling on two cores"); more were not measured.
-    torch.set_num_threads(args.threads or min(2, usable_cores()))
+    # One intra-op thread unless asked: two train the action-loss stages x1.76 faster on an idle 2-core machine but
+    # x0.35 as fast with the other core busy (docs/performance.md, "Distilling on two cores").
+    torch.set_num_threads(args.threads)
     command = resume_command(args)
     progress = interrupt.current()
     progress.command = command
@@ -426,8 +428,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--print-plan", action="store_true",
                    help="print each stage as a `pdiff fit` config (YAML documents) and exit")
     p.add_argument("--overwrite", action="store_true", help="start DIR again, removing what pdiff distill wrote there")
-    p.add_argument("--threads", type=int, help="torch intra-op threads (default: 2 where this process may use two "
-                   "cores or more, else 1; the fastest measured for these model sizes)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; 2 train x1.76 faster "
+                   "on an idle 2-core machine and x0.35 as fast with another process on a core)")
     p.add_argument("--devices", type=int, help="JAX CPU devices the reports' rollouts are spread over (default: one "
                    "per usable core; the figures do not change)")
     p.add_argument("--no-vae-report", action="store_true", help="skip the VAE's reconstruct report")

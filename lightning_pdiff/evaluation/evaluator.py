@@ -247,7 +247,8 @@ class Evaluator:
         posture: Also report each episode's mean torso height and pitch (:attr:`EvalResult.torso_height`,
             :attr:`EvalResult.torso_pitch`), e.g. for behaviour labels.
         devices: JAX devices to spread the chunks over (:func:`use_host_devices`; the module docstring says what
-            it changes). Without ``chunk_size``, the chunk is chosen for ``ceil(num_policies / devices)``.
+            it changes). Without ``chunk_size``, the chunk is chosen for ``ceil(num_policies / devices)``, or
+            for ``num_policies`` with ``split_chunk=False`` (the one-device chunk: the same results as one device).
         record: Also keep every step's joint positions (:attr:`EvalResult.qpos`; the ``recorded`` variant of
             :mod:`lightning_pdiff.evaluation.rollout`, which scans every step: ``early_stop`` and ``posture``
             do not apply).
@@ -273,6 +274,7 @@ class Evaluator:
         posture: bool = False,
         devices: int = 1,
         record: bool = False,
+        split_chunk: bool = True,
     ) -> None:
         if num_policies <= 0 or num_episodes <= 0 or episode_length <= 0:
             raise ValueError("num_policies, num_episodes and episode_length must be positive")
@@ -287,7 +289,8 @@ class Evaluator:
         self.deterministic = bool(deterministic)
         if chunk_size is None:
             chunk_size = choose_chunk(
-                -(-num_policies // self.devices), num_episodes, self.env.state_bytes, spec.num_params,
+                -(-num_policies // self.devices) if split_chunk else num_policies, num_episodes, self.env.state_bytes,
+                spec.num_params,
                 memory_budget_mb
             )
         if chunk_size <= 0:

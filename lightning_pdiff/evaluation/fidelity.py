@@ -175,18 +175,17 @@ def make_evaluator(archive: Archive, settings: RolloutSettings) -> Any:
     :func:`default_chunk`'s, within the memory budget)."""
     from lightning_pdiff.evaluation.evaluator import Evaluator
 
-    num_policies = settings.chunk_size or default_chunk(len(archive))
     return Evaluator(
         archive.env.name,
         archive.spec,
-        num_policies=num_policies,
+        num_policies=settings.chunk_size or default_chunk(len(archive)),
         num_episodes=settings.num_episodes,
         episode_length=settings.episode_length or archive.env.episode_length,
         backend=settings.backend or archive.env.backend,
-        # With several devices the Evaluator would choose its chunk for a share of the batch: name the one-device
-        # chunk, so that --devices changes the wall time and not the numbers.
-        chunk_size=settings.chunk_size if settings.devices == 1 else (settings.chunk_size or num_policies),
+        chunk_size=settings.chunk_size,
         devices=settings.devices,
+        # The one-device chunk on any number of devices: --devices changes the wall time, not the numbers.
+        split_chunk=False,
     )
 
 
