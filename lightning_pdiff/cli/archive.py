@@ -52,7 +52,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         + (f", {summary['qd_score_ppga']:,.1f} (PPGA offset)" if summary["qd_score_ppga"] is not None else ""),
         f"env           {env['name']} / {env['backend']} / {env['episode_length']} steps" if env else "env           unknown",
         f"labels        {'yes' if summary['has_labels'] else 'no'}",
-        *([f"origins       " + ", ".join(f"{name} {count:,}" for name, count in origins.items())
+        *(["origins       " + ", ".join(f"{name} {count:,}" for name, count in origins.items())
            + " (where each elite came from: the starting archive, the model, a QD emitter)"] if origins else []),
         f"size          {summary['file_bytes']:,} bytes on disk, {summary['array_bytes']:,} bytes as float32",
         f"sha256        {summary['sha256']} " + (
