@@ -56,7 +56,7 @@ COLUMNS = {
     "QD / floor": lambda r: r["qd_ratio"] / r["noise_floor_qd_ratio"],
 }
 #: Columns that are not figures of a report.
-FREE = {"machine", "report", "recipe", "distill wall time"}
+FREE = {"machine", "report", "model", "recipe", "distill wall time"}
 
 
 def _std_key(column: str) -> str:
