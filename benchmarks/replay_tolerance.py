@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> Path:
     from lightning_pdiff.archive.files import write_atomic
 
     report = out / "report.json"
-    write_atomic(report, json.dumps({"rows": rows}, indent=1))
+    write_atomic(report, json.dumps({"rows": rows}, separators=(",", ":")) + "\n")
     _plot(rows, out / "replay_tolerance.png")
     print(report)
     return report
