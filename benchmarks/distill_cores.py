@@ -33,6 +33,8 @@ from pathlib import Path
 
 import yaml
 
+from lightning_pdiff.archive.files import write_atomic
+
 VARIANTS = ("threads1", "threads1_free", "threads2", "ddp2")
 
 
@@ -60,7 +62,7 @@ def run_variant(name: str, config: dict, steps: int, root: Path) -> dict:
         config["trainer"].update({"strategy": "ddp", "devices": 2, "accelerator": "cpu"})
         config["data"]["init_args"]["batch_size"] //= 2
     file = run / "config.yaml"
-    file.write_text(yaml.safe_dump(config, sort_keys=False))
+    write_atomic(file, yaml.safe_dump(config, sort_keys=False))
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     cmd = [sys.executable, "-m", "lightning_pdiff.cli.main", "fit", "--config", str(file)]
     if name == "threads1":
@@ -100,8 +102,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
         print("ratios to threads1: " + ", ".join(f"{r['variant']} x{r['steps_per_s'] / base:.2f}" for r in rows))
         result = {"archive": args.archive, "stage": args.stage, "steps": args.steps, "rows": rows}
         if args.json:
-            from lightning_pdiff.archive.files import write_atomic
-
             write_atomic(args.json, json.dumps(result, indent=2) + "\n")
         return result
     finally:

@@ -177,7 +177,8 @@ def qdax_npz(path: Path, n: int = 30) -> Path:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("source", ["ppga", "pyribs", "qdax"])
+@pytest.mark.parametrize("source", [pytest.param("ppga", marks=pytest.mark.long),
+                                    pytest.param("pyribs", marks=pytest.mark.long), "qdax"])
 def test_a_ppga_pyribs_or_qdax_archive_distils_with_one_command(source, archive_files, tmp_path, monkeypatch):
     """The one command on each foreign format, read with the options `pdiff archive info` takes: every stage
     trains on the native copy in DIR, and the LDM's report covers the source's elites."""
