@@ -264,10 +264,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
     from lightning_pdiff.evaluation.fidelity import rollout_devices
 
     # Before anything runs JAX: the reports spread their rollouts over one CPU device per core.
-    try:
-        args.report_devices = rollout_devices(args.devices)
-    except RuntimeError as e:
-        raise ValueError(f"--devices {args.devices}: {e}") from e
+    args.report_devices = rollout_devices(args.devices)
     # One intra-op thread unless asked: two train the action-loss stages x1.76 faster on an idle 2-core machine but
     # x0.35 as fast with the other core busy (docs/performance.md, "Distilling on two cores").
     torch.set_num_threads(args.threads)

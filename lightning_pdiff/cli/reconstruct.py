@@ -172,13 +172,8 @@ def _settings(args: argparse.Namespace) -> RolloutSettings:
 
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
-    if args.devices is not None and args.devices <= 0:
-        raise ValueError(f"--devices: {args.devices} is not a positive number of devices (e.g. --devices 2)")
-    try:
-        devices = rollout_devices(args.devices)
-    except RuntimeError as e:
-        raise ValueError(f"--devices {args.devices}: {e}") from e
-    return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size, devices=devices)
+    return RolloutSettings(args.episodes, args.episode_length, args.backend, args.chunk_size,
+                           devices=rollout_devices(args.devices))
 
 
 def _cache(args: argparse.Namespace) -> RolloutCache | None:

@@ -149,13 +149,20 @@ def rollout_devices(requested: int | None = None) -> int:
 
     ``None`` (the default of ``--devices``): on a CPU one device per usable core (:func:`usable_cores`), as many as
     JAX can still be given; JAX fixes its CPU device count when it first runs, so a process that has rolled out
-    already keeps the devices it has. On an accelerator, 1. A number: exactly that many (1 always works; more
-    raises :class:`RuntimeError` when JAX has started with fewer).
+    already keeps the devices it has. On an accelerator, 1. A number: exactly that many (1 always works).
+
+    Raises:
+        ValueError: ``requested`` is not positive, or JAX has started with fewer devices (the ``--devices`` line).
     """
     from lightning_pdiff.evaluation.evaluator import use_host_devices
 
     if requested is not None:
-        return 1 if requested == 1 else len(use_host_devices(requested))
+        if requested <= 0:
+            raise ValueError(f"--devices: {requested} is not a positive number of devices (e.g. --devices 2)")
+        try:
+            return 1 if requested == 1 else len(use_host_devices(requested))
+        except RuntimeError as e:
+            raise ValueError(f"--devices {requested}: {e}") from e
     import jax
 
     cores = usable_cores()
